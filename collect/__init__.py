@@ -1,0 +1,1 @@
+"""Device drivers, the simulated rig, teleoperation and the synchronized MCAP recorder (no torch here)."""

@@ -1,0 +1,155 @@
+"""Device interfaces of the rig: the samples devices produce and the Protocols drivers implement.
+
+Every sample carries a `Stamp`: the device's capture time mapped onto the host clock, the host receive time
+(both integer nanoseconds on `collect.clock.now_ns()`'s clock) and the device's own frame counter, so drops
+(counter gaps) and latency (receive minus capture) stay visible all the way into the dataset.
+
+Drivers block in `read()` until their next sample is available (a camera's next frame, a polled device's next
+deadline) and raise `DeviceError` with a message an operator can act on. Generic loops never branch on which
+driver they hold.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal, Protocol, runtime_checkable
+
+import numpy as np
+
+Role = Literal["front", "wrist", "tactile", "arm", "gripper", "teleop"]
+ROLES: tuple[Role, ...] = ("front", "wrist", "tactile", "arm", "gripper", "teleop")
+
+
+class DeviceError(RuntimeError):
+    """A device failed to open or read. The message names the device and what to check."""
+
+
+@dataclass(frozen=True, slots=True)
+class Stamp:
+    capture_ns: int  # device capture time mapped onto the host clock
+    receive_ns: int  # host time at which the driver received the sample
+    seq: int  # device frame counter; a gap of k means k - 1 samples were dropped upstream
+
+
+@dataclass(frozen=True, slots=True)
+class StreamInfo:
+    """What a device will produce, known before it connects."""
+
+    name: str  # stream name in the episode file, e.g. "front", "tactile", "arm"
+    kind: Literal["image", "tactile", "arm", "gripper", "teleop"]  # tactile: an image whose flow must survive
+    rate_hz: float  # nominal rate; the recorder measures the achieved one
+    width: int = 0  # images only
+    height: int = 0
+    has_depth: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    """One image from a colour camera or the tactile sensor."""
+
+    stamp: Stamp
+    rgb: np.ndarray  # (H, W, 3) uint8, RGB order
+    depth: np.ndarray | None = None  # (H, W) uint16 depth in millimetres, aligned to `rgb`, if enabled
+
+
+@dataclass(frozen=True, slots=True)
+class ArmState:
+    """One sample of the arm's state stream (~100 Hz)."""
+
+    stamp: Stamp
+    joints: np.ndarray  # (6,) rad
+    joint_velocities: np.ndarray  # (6,) rad/s
+    tcp_position: np.ndarray  # (3,) m, in the base frame
+    tcp_rotation: np.ndarray  # (3, 3) rotation matrix of the TCP frame in the base frame
+    mode: int = 0  # controller mode (xArm: 0 position, 1 servo, 2 free drive, ...)
+    state: int = 0  # controller state (xArm: 0/1/2 ready or moving, 3 paused, 4 stopped)
+    error_code: int = 0  # controller error, 0 when none
+
+
+@dataclass(frozen=True, slots=True)
+class GripperState:
+    stamp: Stamp
+    position: float  # xArm gripper units, 0 = closed, 850 = open
+    target: float  # last commanded position, same units
+
+
+@dataclass(frozen=True, slots=True)
+class TeleopCommand:
+    """What the operator (or a script) asks the arm to do at one control tick."""
+
+    stamp: Stamp
+    tcp_position: np.ndarray  # (3,) m, target in the base frame
+    tcp_rotation: np.ndarray  # (3, 3) target orientation
+    gripper: float  # target gripper position, 0 = closed, 850 = open
+    joints: np.ndarray | None = None  # (6,) rad: a joint-space target, when the input produces one
+    source: str = ""  # which input produced it ("scripted", "web", "spacemouse", ...)
+    meta: dict[str, str] = field(default_factory=dict)  # e.g. the scripted phase
+
+
+Sample = Frame | ArmState | GripperState | TeleopCommand
+
+
+@runtime_checkable
+class Device(Protocol):
+    """Lifecycle shared by every driver; use it through `with` (see `collect.rig.Rig`)."""
+
+    name: str
+
+    def streams(self) -> list[StreamInfo]:
+        """The streams this device will produce, available before `open()`."""
+        ...
+
+    def open(self) -> None: ...
+
+    def close(self) -> None: ...
+
+
+@runtime_checkable
+class ColorCamera(Device, Protocol):
+    def read(self, timeout_s: float = 1.0) -> Frame:
+        """Block until the next frame; raise `DeviceError` after `timeout_s` without one."""
+        ...
+
+
+@runtime_checkable
+class TactileSensor(Device, Protocol):
+    def read(self, timeout_s: float = 1.0) -> Frame:
+        """Block until the next tactile image (preprocessed: cropped, 320x240 RGB)."""
+        ...
+
+
+@runtime_checkable
+class Arm(Device, Protocol):
+    def read(self, timeout_s: float = 1.0) -> ArmState:
+        """Block until the next state sample of the report stream."""
+        ...
+
+    def command_pose(self, tcp_position: np.ndarray, tcp_rotation: np.ndarray) -> None:
+        """Stream a Cartesian target; the driver enforces limits and the per-step clamp."""
+        ...
+
+    def command_joints(self, joints: np.ndarray) -> None:
+        """Stream a joint-space target (rad); limits and the per-step clamp are enforced."""
+        ...
+
+    def stop(self) -> None:
+        """Stop motion now (emergency stop); safe to call from any thread, at any time."""
+        ...
+
+
+@runtime_checkable
+class Gripper(Device, Protocol):
+    def read(self, timeout_s: float = 1.0) -> GripperState:
+        """Block until the next polled position."""
+        ...
+
+    def command(self, position: float) -> None:
+        """Set the target opening, 0 (closed) .. 850 (open)."""
+        ...
+
+
+@runtime_checkable
+class TeleopInput(Device, Protocol):
+    def next_command(self, arm: ArmState, gripper: GripperState | None, now_ns: int) -> TeleopCommand | None:
+        """The target for this control tick given the measured state; None holds the current target."""
+        ...

@@ -1,0 +1,184 @@
+"""A running rig: its devices opened, each read by its own thread, and the 30 Hz teleoperation loop.
+
+Samples fan out to subscribers (the recorder's `sink`, the app's live views) from the device threads;
+subscribers must return at once. The latest sample of every stream is kept for whoever polls. Errors are kept
+per device in plain words; a device that fails is retried, and the arm is stopped if the teleop loop cannot
+run. Use it as a context manager:
+
+    with Rig(RigConfig()) as rig, Recorder(rig.streams()) as rec:
+        rig.subscribe(rec.sink)
+        ...
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from collections.abc import Callable
+from typing import Any, Protocol, runtime_checkable
+
+from collect.clock import Ticker, now_ns
+from collect.config import RigConfig
+from collect.devices import (
+    Arm,
+    ArmState,
+    Device,
+    DeviceError,
+    Gripper,
+    GripperState,
+    Role,
+    Sample,
+    StreamInfo,
+    TeleopInput,
+)
+
+Subscriber = Callable[[str, Sample], None]
+
+
+@runtime_checkable
+class EpisodeAware(Protocol):
+    """Devices that prepare for a new episode (the sim's scripted operator resets the scene)."""
+
+    def on_episode_start(self, index: int, seed: int) -> None: ...
+
+
+class Rig:
+    def __init__(self, config: RigConfig | None = None, *, control_hz: float = 30.0) -> None:
+        self.config = config or RigConfig()
+        self.control_hz = control_hz
+        self.devices: dict[Role, Device] = self.config.build()
+        self._subscribers: list[Subscriber] = []
+        self._latest: dict[str, Sample] = {}
+        self.errors: dict[str, str] = {}
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._stack = contextlib.ExitStack()
+        self.teleop_enabled = threading.Event()
+        self.teleop_enabled.set()
+
+    # ---- lifecycle ----------------------------------------------------------------------------------------
+    def __enter__(self) -> Rig:
+        try:
+            for role, device in self.devices.items():
+                try:
+                    device.open()
+                except DeviceError:
+                    raise
+                except Exception as e:
+                    raise DeviceError(f"{role} device {device.name} failed to open: {e}") from e
+                self._stack.callback(device.close)
+            self._stack.callback(self._join)
+            for role, device in self.devices.items():
+                if hasattr(device, "read"):
+                    t = threading.Thread(
+                        target=self._read_loop, args=(role, device), name=f"rig-{role}", daemon=True
+                    )
+                    self._threads.append(t)
+            if "teleop" in self.devices and "arm" in self.devices:
+                self._threads.append(
+                    threading.Thread(target=self._control_loop, name="rig-control", daemon=True)
+                )
+            for t in self._threads:
+                t.start()
+        except BaseException:
+            self._stack.close()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if exc[0] is not None:
+            self.emergency_stop()
+        self._stop.set()
+        self._stack.close()
+
+    def _join(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+
+    # ---- data out -----------------------------------------------------------------------------------------
+    def streams(self) -> list[StreamInfo]:
+        return [s for d in self.devices.values() for s in d.streams()]
+
+    def subscribe(self, subscriber: Subscriber) -> None:
+        self._subscribers.append(subscriber)
+
+    def unsubscribe(self, subscriber: Subscriber) -> None:
+        with contextlib.suppress(ValueError):
+            self._subscribers.remove(subscriber)
+
+    def latest(self, stream: str) -> Sample | None:
+        return self._latest.get(stream)
+
+    def _publish(self, stream: str, sample: Sample) -> None:
+        self._latest[stream] = sample
+        for subscriber in tuple(self._subscribers):
+            subscriber(stream, sample)
+
+    # ---- control ------------------------------------------------------------------------------------------
+    def start_episode(self, index: int, *, seed: int) -> None:
+        """Let every device that cares prepare for episode `index` (e.g. the sim resets its scene)."""
+        for device in self.devices.values():
+            if isinstance(device, EpisodeAware):
+                device.on_episode_start(index, seed)
+
+    def emergency_stop(self) -> None:
+        """Stop the arm now and stop streaming teleop commands to it."""
+        self.teleop_enabled.clear()
+        arm = self.devices.get("arm")
+        if isinstance(arm, Arm):
+            with contextlib.suppress(Exception):
+                arm.stop()
+
+    def device(self, role: Role) -> Any:
+        return self.devices.get(role)
+
+    # ---- threads ------------------------------------------------------------------------------------------
+    def _read_loop(self, role: Role, device: Any) -> None:
+        name = device.streams()[0].name
+        backoff = 0.1
+        while not self._stop.is_set():
+            try:
+                sample = device.read(timeout_s=1.0)
+            except DeviceError as e:
+                if self._stop.is_set():
+                    return
+                self.errors[role] = str(e)
+                time.sleep(backoff)
+                backoff = min(2.0, backoff * 2)
+                continue
+            backoff = 0.1
+            self.errors.pop(role, None)
+            self._publish(name, sample)
+
+    def _control_loop(self) -> None:
+        teleop: TeleopInput = self.devices["teleop"]  # type: ignore[assignment]
+        arm: Arm = self.devices["arm"]  # type: ignore[assignment]
+        gripper: Gripper | None = self.devices.get("gripper")  # type: ignore[assignment]
+        arm_stream = arm.streams()[0].name
+        grip_stream = gripper.streams()[0].name if gripper is not None else ""
+        teleop_stream = teleop.streams()[0].name
+        ticker = Ticker(self.control_hz)
+        while ticker.wait(self._stop):
+            state = self._latest.get(arm_stream)
+            if not isinstance(state, ArmState) or not self.teleop_enabled.is_set():
+                continue
+            grip = self._latest.get(grip_stream)
+            try:
+                command = teleop.next_command(
+                    state, grip if isinstance(grip, GripperState) else None, now_ns()
+                )
+                if command is None:
+                    continue
+                if command.joints is not None:
+                    arm.command_joints(command.joints)
+                else:
+                    arm.command_pose(command.tcp_position, command.tcp_rotation)
+                if gripper is not None:
+                    gripper.command(command.gripper)
+            except Exception as e:  # losing the input must never leave the arm moving
+                self.errors["teleop"] = f"teleop failed ({e}); the arm was stopped"
+                self.emergency_stop()
+                continue
+            self._publish(teleop_stream, command)

@@ -1,0 +1,173 @@
+"""Headless recording sessions: N timed episodes back to back (what `vtam record` runs).
+
+Before recording, any episode a crash left behind in the output folder (its sidecar still says "recording",
+or its MCAP has no footer) is recovered, so an interrupted session never leaves a broken file for later tools.
+"""
+
+from __future__ import annotations
+
+import getpass
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+from collect.clock import now_ns
+from collect.config import RigConfig
+from collect.devices import DeviceError
+from collect.recorder.episode import (
+    EpisodeInfo,
+    Outcome,
+    episode_stem,
+    read_sidecar,
+    sidecar_path,
+    write_json_atomic,
+)
+from collect.recorder.recorder import EpisodeResult, Recorder, RecorderSettings
+from collect.recorder.recover import RecoveryError, RecoveryReport, is_complete, recover
+from collect.rig import Rig
+
+
+@runtime_checkable
+class GroundTruth(Protocol):
+    """A device that knows whether the task succeeded (the simulator does; a real rig asks the operator)."""
+
+    def succeeded(self) -> bool: ...
+
+
+@dataclass
+class SessionPlan:
+    out: Path
+    episodes: int = 1
+    seconds: float = 10.0
+    task: str = "pick_place_chip"
+    instruction: str = "pick up the chip and place it on the plate"
+    operator: str = field(default_factory=getpass.getuser)
+    seed: int = 0
+    reset_seconds: float = 0.0
+    extra: dict[str, str] = field(default_factory=dict)
+
+
+def software_version() -> str:
+    from vtam import __version__
+
+    return __version__
+
+
+def recover_folder(folder: Path, *, log: Callable[[str], None] = print) -> list[RecoveryReport]:
+    """Recover every interrupted episode in `folder`; returns what was done (nothing for clean folders)."""
+    reports: list[RecoveryReport] = []
+    if not folder.is_dir():
+        return reports
+    for mcap in sorted(folder.glob("*.mcap")):
+        sidecar = read_sidecar(mcap)
+        interrupted = sidecar is not None and sidecar.get("status") == "recording"
+        if not interrupted and is_complete(mcap):
+            continue
+        try:
+            report = recover_episode(mcap)
+        except RecoveryError as e:
+            log(f"cannot recover {mcap.name}: {e}")
+            continue
+        reports.append(report)
+        log(f"recovered interrupted episode: {report.summary()}")
+    return reports
+
+
+def recover_episode(path: Path) -> RecoveryReport:
+    """Repair one episode file in place (the original is kept aside) and mark its sidecar."""
+    report = recover(path)
+    sidecar = read_sidecar(path)
+    if sidecar is not None and sidecar.get("status") == "recording":
+        outcome = sidecar.get("outcome") or {}
+        outcome.setdefault("success", None)
+        outcome["stop_reason"] = "interrupted"
+        outcome["notes"] = (
+            outcome.get("notes", "") + "\n[recorder] recovered after the recorder was killed"
+        ).strip()
+        sidecar.update(status="recovered", outcome=outcome, recovery=report.summary())
+        write_json_atomic(sidecar_path(path), sidecar)
+    return report
+
+
+def record_episodes(
+    plan: SessionPlan,
+    rig_config: RigConfig | None = None,
+    settings: RecorderSettings | None = None,
+    *,
+    log: Callable[[str], None] = print,
+) -> list[EpisodeResult]:
+    """Record `plan.episodes` episodes of `plan.seconds` each into `plan.out`, one MCAP per episode."""
+    rig_config = rig_config or RigConfig(seed=plan.seed)
+    plan.out.mkdir(parents=True, exist_ok=True)
+    recover_folder(plan.out, log=log)
+    results: list[EpisodeResult] = []
+    with Rig(rig_config) as rig, Recorder(rig.streams(), settings) as recorder:
+        rig.subscribe(recorder.sink)
+        _wait_until_live(rig)
+        judge = next((d for d in rig.devices.values() if isinstance(d, GroundTruth)), None)
+        for index in range(plan.episodes):
+            rig.start_episode(index, seed=plan.seed * 100_003 + index)
+            start = now_ns()
+            path = plan.out / f"{episode_stem(plan.task, start, index)}.mcap"
+            info = EpisodeInfo(
+                episode_id=uuid.uuid4().hex,
+                task=plan.task,
+                instruction=plan.instruction,
+                operator=plan.operator,
+                rig=rig_config.to_dict(),
+                software_version=software_version(),
+                start_time_ns=start,
+                extra={"kind": "demo", "index": str(index), **plan.extra},
+            )
+            recorder.start(path, info, planned_seconds=plan.seconds)
+            log(f"[{index + 1}/{plan.episodes}] recording {path.name} for {plan.seconds:g} s")
+            reason = "completed"
+            try:
+                deadline = time.monotonic() + plan.seconds
+                while time.monotonic() < deadline and recorder.failure is None:
+                    time.sleep(min(0.05, max(0.0, deadline - time.monotonic())))
+            except KeyboardInterrupt:
+                reason = "interrupted"
+            success = judge.succeeded() if judge is not None else None
+            result = recorder.stop(Outcome(success=success, stop_reason=reason))
+            results.append(result)
+            log(_episode_summary(result, rig.errors))
+            if reason == "interrupted":
+                raise KeyboardInterrupt
+            if result.outcome.stop_reason in ("disk_full", "write_error"):
+                log("stopping the session: " + result.outcome.notes.splitlines()[-1])
+                break
+            if plan.reset_seconds > 0 and index + 1 < plan.episodes:
+                time.sleep(plan.reset_seconds)
+    return results
+
+
+def _wait_until_live(rig: Rig, timeout_s: float = 10.0) -> None:
+    """Every stream must deliver a first sample before recording starts; name the ones that do not."""
+    deadline = time.monotonic() + timeout_s
+    streams = [s.name for s in rig.streams() if s.kind != "teleop"]
+    while time.monotonic() < deadline:
+        if all(rig.latest(name) is not None for name in streams):
+            return
+        time.sleep(0.02)
+    silent = [name for name in streams if rig.latest(name) is None]
+    details = "; ".join(f"{role}: {err}" for role, err in rig.errors.items())
+    raise DeviceError(
+        f"no data from {', '.join(silent)} after {timeout_s:.0f} s" + (f" ({details})" if details else "")
+    )
+
+
+def _episode_summary(result: EpisodeResult, errors: dict[str, str]) -> str:
+    label = {None: "unlabelled", True: "success", False: "failure"}[result.outcome.success]
+    lines = [
+        f"saved {result.path.name}: {result.duration_s:.1f} s, {result.messages} messages, "
+        f"{result.bytes / 2**20:.1f} MiB, {label}, stop -> ready {result.stop_to_ready_s * 1e3:.0f} ms",
+        result.sync.format_table(),
+    ]
+    if result.outcome.stop_reason != "completed":
+        lines.append(f"stopped: {result.outcome.stop_reason}. {result.outcome.notes}")
+    lines += [f"device {role}: {err}" for role, err in errors.items()]
+    return "\n".join(lines)

@@ -1,0 +1,287 @@
+"""Simulated devices: the same Protocols as the real drivers, reading the shared `SimWorld`.
+
+Each sensor behaves like the hardware it stands for where synchronisation code can tell: frames are captured on
+the device's own schedule (with jitter), carry a device clock with its own offset and drift that the driver maps
+onto the host clock, arrive after a transport latency, and are occasionally dropped (a counter gap).
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from collect.clock import ClockMapper, Ticker, now_ns, sleep_until_ns
+from collect.devices import ArmState, DeviceError, Frame, GripperState, Role, Stamp, StreamInfo
+from collect.sim.kinematics import DEFAULT_WORKSPACE, JOINT_LIMITS, IKError
+
+if TYPE_CHECKING:
+    from collect.config import SimArmConfig, SimCameraConfig, SimGripperConfig, SimTactileConfig
+    from collect.sim.state import WorldSnapshot
+    from collect.sim.world import SimWorld
+
+_DRIFT_PPM = 20.0  # device crystal drift relative to the host
+
+
+class _SensorClock:
+    """Capture schedule, device clock and transport of one simulated sensor."""
+
+    def __init__(
+        self,
+        *,
+        rate_hz: float,
+        latency_ms: float,
+        jitter_ms: float,
+        drop_probability: float,
+        clock_offset_ms: float,
+        rng: np.random.Generator,
+    ) -> None:
+        self._ticker = Ticker(rate_hz)
+        self._rng = rng
+        self._latency_ns = latency_ms * 1e6
+        self._jitter_ns = jitter_ms * 1e6
+        self._drop = drop_probability
+        self._offset_ns = clock_offset_ms * 1e6
+        self._t0 = now_ns()
+        self._seq = 0
+        # the driver knows the nominal transport latency (as RealSense's global-time mapping does), so the
+        # mapped capture time is biased only by how much faster than nominal the fastest frame travelled
+        self._mapper = ClockMapper(min_latency_ns=int(self._latency_ns))
+        self.stop = threading.Event()
+
+    def wait_capture(self) -> tuple[int, int]:
+        """Sleep until the next frame that the device does not drop; returns (true capture ns, seq)."""
+        while True:
+            capture = self._ticker.next_deadline_ns() + int(self._rng.normal(0.0, self._jitter_ns))
+            self._seq += 1 + self._ticker.missed
+            self._ticker.missed = 0
+            if self._rng.random() >= self._drop:
+                break
+        if not sleep_until_ns(capture, self.stop):
+            raise DeviceError("device closed while waiting for a frame")
+        return capture, self._seq
+
+    def deliver(self, capture_true_ns: int, seq: int) -> Stamp:
+        """Sleep until the frame arrives at the host and stamp it as a driver would."""
+        extra = self._rng.gamma(2.0, 0.1 * self._latency_ns) if self._latency_ns > 0 else 0.0
+        arrival = capture_true_ns + int(self._latency_ns + extra)
+        sleep_until_ns(arrival, self.stop)
+        receive = max(now_ns(), arrival)
+        elapsed_s = (capture_true_ns - self._t0) / 1e9
+        device_ns = capture_true_ns + int(self._offset_ns + _DRIFT_PPM * 1e-6 * elapsed_s * 1e9)
+        return Stamp(capture_ns=self._mapper.to_host(device_ns, receive), receive_ns=receive, seq=seq)
+
+
+class _SimDevice:
+    """Opening acquires the shared world (starting its physics thread); closing releases it."""
+
+    def __init__(self, role: Role, world: SimWorld) -> None:
+        self.name = f"sim-{role}"
+        self.role = role
+        self.world = world
+        self._open = False
+
+    def open(self) -> None:
+        if not self._open:
+            self.world.acquire()
+            self._open = True
+
+    def close(self) -> None:
+        if self._open:
+            self._open = False
+            self.world.release()
+
+    def _check_open(self) -> None:
+        if not self._open:
+            raise DeviceError(f"{self.name} is not open; open the rig before reading it")
+
+
+class SimCamera(_SimDevice):
+    """A D455 colour stream rendered from the scene: `front` is fixed, `wrist` rides on the gripper."""
+
+    def __init__(self, role: Role, config: SimCameraConfig, world: SimWorld, *, seed: int) -> None:
+        super().__init__(role, world)
+        self.config = config
+        self._seed = seed
+        from collect.sim.render import CameraModel, SceneRenderer
+
+        self._renderer = SceneRenderer(CameraModel.d455_color(config.width, config.height))
+        self._clock: _SensorClock | None = None
+
+    def streams(self) -> list[StreamInfo]:
+        c = self.config
+        return [StreamInfo(self.role, "image", c.rate_hz, width=c.width, height=c.height)]
+
+    def open(self) -> None:
+        super().open()
+        c = self.config
+        self._clock = _SensorClock(
+            rate_hz=c.rate_hz,
+            latency_ms=c.latency_ms,
+            jitter_ms=c.jitter_ms,
+            drop_probability=c.drop_probability,
+            clock_offset_ms=c.clock_offset_ms,
+            rng=np.random.default_rng(self._seed),
+        )
+
+    def close(self) -> None:
+        if self._clock is not None:
+            self._clock.stop.set()
+        super().close()
+
+    def camera_pose(self, snapshot: WorldSnapshot) -> np.ndarray:
+        from collect.sim.render import front_camera_pose, wrist_camera_pose
+
+        return wrist_camera_pose(snapshot.tcp_pose) if self.role == "wrist" else front_camera_pose()
+
+    def read(self, timeout_s: float = 1.0) -> Frame:
+        self._check_open()
+        assert self._clock is not None
+        capture, seq = self._clock.wait_capture()
+        snapshot = self.world.snapshot()
+        rgb = self._renderer.render(snapshot, self.camera_pose(snapshot))
+        return Frame(self._clock.deliver(capture, seq), rgb)
+
+
+class SimTactile(_SimDevice):
+    """A GelSight Mini at its native ~25 Hz; the gel is pressed while the gripper holds the chip."""
+
+    def __init__(self, role: Role, config: SimTactileConfig, world: SimWorld, *, seed: int) -> None:
+        super().__init__(role, world)
+        self.config = config
+        self._seed = seed
+        from collect.sim.tactile import GelSightRenderer
+
+        self._renderer = GelSightRenderer(config.width, config.height, seed=seed)
+        self._rng = np.random.default_rng(seed + 1)
+        self._clock: _SensorClock | None = None
+
+    def streams(self) -> list[StreamInfo]:
+        c = self.config
+        return [StreamInfo(self.role, "tactile", c.rate_hz, width=c.width, height=c.height)]
+
+    def open(self) -> None:
+        super().open()
+        c = self.config
+        self._clock = _SensorClock(
+            rate_hz=c.rate_hz,
+            latency_ms=c.latency_ms,
+            jitter_ms=c.jitter_ms,
+            drop_probability=c.drop_probability,
+            clock_offset_ms=c.clock_offset_ms,
+            rng=np.random.default_rng(self._seed),
+        )
+
+    def close(self) -> None:
+        if self._clock is not None:
+            self._clock.stop.set()
+        super().close()
+
+    def read(self, timeout_s: float = 1.0) -> Frame:
+        self._check_open()
+        assert self._clock is not None
+        capture, seq = self._clock.wait_capture()
+        rgb = self._renderer.render(self.world.snapshot().contact, self._rng)
+        return Frame(self._clock.deliver(capture, seq), rgb)
+
+
+class SimArm(_SimDevice):
+    """The xArm6's 100 Hz report stream and a servo-style command interface with the real limits."""
+
+    def __init__(self, role: Role, config: SimArmConfig, world: SimWorld) -> None:
+        super().__init__(role, world)
+        self.config = config
+        world.max_joint_speed = config.max_joint_speed
+        self._last_t = 0
+        self._seq = 0
+        self.last_error = ""  # the latest rejected command, in words
+
+    def streams(self) -> list[StreamInfo]:
+        return [StreamInfo(self.role, "arm", self.config.rate_hz)]
+
+    def read(self, timeout_s: float = 1.0) -> ArmState:
+        self._check_open()
+        snap = self.world.wait_for_step(self._last_t, timeout_s)
+        if snap is None:
+            raise DeviceError(f"{self.name}: no state for {timeout_s:.1f} s; the simulator stopped")
+        self._seq += 1
+        self._last_t = snap.t_ns
+        receive = max(now_ns(), snap.t_ns + int(self.config.latency_ms * 1e6))
+        return ArmState(
+            stamp=Stamp(capture_ns=snap.t_ns, receive_ns=receive, seq=self._seq),
+            joints=snap.joints,
+            joint_velocities=snap.joint_velocities,
+            tcp_position=snap.tcp_pose[:3, 3].copy(),
+            tcp_rotation=snap.tcp_pose[:3, :3].copy(),
+            mode=1,
+            state=4 if self.world.halted else 2,
+            error_code=0,
+        )
+
+    def command_pose(self, tcp_position: np.ndarray, tcp_rotation: np.ndarray) -> None:
+        current = self.world.snapshot().tcp_pose[:3, 3]
+        target = DEFAULT_WORKSPACE.clamp(np.asarray(tcp_position, dtype=float))
+        step = target - current
+        norm = float(np.linalg.norm(step))
+        if norm > self.config.max_step_m:
+            # the per-step clamp of servo mode: never jump further than max_step_m in one command
+            target = current + step * (self.config.max_step_m / norm)
+        try:
+            joints = self.world.solve_pose(target, tcp_rotation)
+        except IKError as e:
+            self.last_error = f"target pose unreachable: {e}"
+            return
+        self.world.set_joint_target(joints)
+
+    def command_joints(self, joints: np.ndarray) -> None:
+        q = np.clip(np.asarray(joints, dtype=float), JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
+        self.world.set_joint_target(q)
+
+    def stop(self) -> None:
+        self.world.halt()
+
+    def resume(self) -> None:
+        self.world.resume()
+
+
+class SimGripper(_SimDevice):
+    """The xArm gripper, polled at a fixed rate like the real (slow Modbus) position read."""
+
+    def __init__(self, role: Role, config: SimGripperConfig, world: SimWorld) -> None:
+        super().__init__(role, world)
+        self.config = config
+        world.gripper_speed = config.speed
+        self._ticker: Ticker | None = None
+        self._seq = 0
+        self._stop = threading.Event()
+
+    def streams(self) -> list[StreamInfo]:
+        return [StreamInfo(self.role, "gripper", self.config.rate_hz)]
+
+    def open(self) -> None:
+        super().open()
+        self._stop.clear()
+        self._ticker = Ticker(self.config.rate_hz)
+
+    def close(self) -> None:
+        self._stop.set()
+        super().close()
+
+    def read(self, timeout_s: float = 1.0) -> GripperState:
+        self._check_open()
+        assert self._ticker is not None
+        deadline = self._ticker.next_deadline_ns()
+        if not sleep_until_ns(deadline, self._stop):
+            raise DeviceError(f"{self.name} closed")
+        snap = self.world.snapshot()
+        # the Modbus round trip: the value is sampled mid-transaction and arrives at its end
+        sleep_until_ns(deadline + int(self.config.latency_ms * 1e6), self._stop)
+        self._seq += 1
+        stamp = Stamp(
+            capture_ns=deadline + int(self.config.latency_ms * 5e5), receive_ns=now_ns(), seq=self._seq
+        )
+        return GripperState(stamp, position=snap.gripper_position, target=snap.gripper_target)
+
+    def command(self, position: float) -> None:
+        self.world.set_gripper_target(position)

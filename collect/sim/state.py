@@ -1,0 +1,39 @@
+"""Plain-data snapshots of the simulated world, shared by the sim devices, the renderer and the tactile sim."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+GRIPPER_OPEN = 850.0  # xArm gripper units: 850 = open (85 mm between the finger pads), 0 = closed
+GRIPPER_MM_PER_UNIT = 0.1
+
+
+@dataclass(frozen=True, slots=True)
+class TactileContact:
+    """The gel's deformation under the object, in the sensor's image frame."""
+
+    depth_mm: float  # press depth of the object into the gel, 0 .. ~1.5 mm
+    shear_mm: tuple[float, float]  # tangential displacement of the gel surface (x right, y down in the image)
+    center: tuple[float, float]  # contact centre in normalised image coordinates, (0.5, 0.5) = image centre
+    radius: float  # contact patch radius as a fraction of the image width
+
+
+@dataclass(frozen=True, slots=True)
+class WorldSnapshot:
+    """Everything the renderer and the sensors need at one instant (world frame = arm base, metres)."""
+
+    t_ns: int  # host time of this physics step (collect.clock.now_ns)
+    joints: np.ndarray  # (6,) rad, measured
+    joint_velocities: np.ndarray  # (6,) rad/s
+    link_poses: tuple[np.ndarray, ...]  # 4x4 poses: base, link1..link6 (7 entries)
+    tcp_pose: np.ndarray  # 4x4 pose of the TCP (between the finger pads)
+    gripper_position: float  # measured opening, 0 (closed) .. 850 (open)
+    gripper_target: float
+    chip_pose: np.ndarray  # 4x4 pose of the chip's centre
+    chip_size: tuple[float, float, float]  # box dimensions (x, y, z) in metres
+    chip_grasped: bool
+    plate_position: np.ndarray  # (3,) centre of the target plate on the table
+    plate_radius: float
+    contact: TactileContact | None  # None when the tactile finger touches nothing

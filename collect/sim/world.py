@@ -1,0 +1,251 @@
+"""The simulated tabletop: an xArm6 with its gripper, a fragile chip to pick and a plate to place it on.
+
+One physics thread steps the world at 100 Hz against absolute deadlines; the simulated devices only read
+immutable `WorldSnapshot`s (swapped atomically), so cameras, tactile sensor and arm stream never contend for
+more than a pointer. Devices `acquire()` the world when they open and `release()` it when they close; the
+thread runs while at least one holds it.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+from collect.clock import Ticker, now_ns
+from collect.geometry import rot_z, transform
+from collect.sim.kinematics import (
+    HOME_JOINTS,
+    JOINT_LIMITS,
+    ik,
+    link_poses,
+    tcp_pose,
+)
+from collect.sim.state import GRIPPER_MM_PER_UNIT, GRIPPER_OPEN, TactileContact, WorldSnapshot
+
+PHYSICS_HZ = 100.0
+CHIP_SIZE = (0.050, 0.035, 0.006)  # m: the chip is gripped across its 35 mm side
+PLATE_RADIUS = 0.06
+GEL_WIDTH_M = 0.0192  # the GelSight Mini's 320 px image spans ~19 mm at ~0.06 mm/px
+GEL_HEIGHT_M = 0.0144
+PRESS_MM_PER_SQUEEZE_MM = 0.25  # gel press depth per mm of gripper closing commanded past first contact
+MAX_PRESS_MM = 1.5
+SHEAR_MM_PER_G = 0.15  # tangential gel displacement per 1 g of load on the chip
+
+
+class SimWorld:
+    """Shared state of the simulated rig, stepped at 100 Hz by its own thread while acquired."""
+
+    def __init__(self, *, seed: int = 0, max_joint_speed: float = 1.5, gripper_speed: float = 1500.0) -> None:
+        self._rng = np.random.default_rng(seed)
+        self.max_joint_speed = max_joint_speed
+        self.gripper_speed = gripper_speed
+        self._lock = threading.Lock()
+        self._stepped = threading.Condition(self._lock)
+        self._users = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._joints = HOME_JOINTS.copy()
+        self._joint_target = HOME_JOINTS.copy()
+        self._velocities = np.zeros(6)
+        self._gripper = GRIPPER_OPEN
+        self._gripper_target = GRIPPER_OPEN
+        self._chip = np.eye(4)
+        self._grasp_offset: np.ndarray | None = None  # chip pose in the TCP frame while held
+        self._plate = np.zeros(3)
+        self._tcp_velocity = np.zeros(3)
+        self._tcp_accel = np.zeros(3)
+        self._halted = False
+        self._snapshot: WorldSnapshot
+        self.place_scene()
+
+    # ---- lifecycle -------------------------------------------------------------------------------------
+    def acquire(self) -> None:
+        with self._lock:
+            self._users += 1
+            if self._thread is None:
+                self._stop.clear()
+                self._thread = threading.Thread(target=self._run, name="sim-physics", daemon=True)
+                self._thread.start()
+
+    def release(self) -> None:
+        with self._lock:
+            self._users = max(0, self._users - 1)
+            thread = self._thread if self._users == 0 else None
+            if thread is not None:
+                self._stop.set()
+                self._thread = None
+        if thread is not None:
+            thread.join(timeout=2.0)
+
+    # ---- what devices read -----------------------------------------------------------------------------
+    def snapshot(self) -> WorldSnapshot:
+        return self._snapshot
+
+    def wait_for_step(self, after_ns: int, timeout_s: float) -> WorldSnapshot | None:
+        """Block until a physics step newer than `after_ns` is published; None on timeout."""
+        with self._stepped:
+            ok = self._stepped.wait_for(lambda: self._snapshot.t_ns > after_ns, timeout=timeout_s)
+            return self._snapshot if ok else None
+
+    # ---- what devices command --------------------------------------------------------------------------
+    def set_joint_target(self, joints: np.ndarray) -> None:
+        with self._lock:
+            if not self._halted:
+                self._joint_target = np.clip(joints, JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
+
+    def solve_pose(self, position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+        """Joints reaching the TCP pose, seeded from the current target; raises IKError when unreachable."""
+        with self._lock:
+            seed = self._joint_target.copy()
+        return ik(transform(rotation, position), seed)
+
+    def set_gripper_target(self, position: float) -> None:
+        with self._lock:
+            if not self._halted:
+                self._gripper_target = float(np.clip(position, 0.0, GRIPPER_OPEN))
+
+    def halt(self) -> None:
+        """Emergency stop: hold the measured joints and ignore commands until `resume()`."""
+        with self._lock:
+            self._halted = True
+            self._joint_target = self._joints.copy()
+
+    def resume(self) -> None:
+        with self._lock:
+            self._halted = False
+
+    @property
+    def halted(self) -> bool:
+        return self._halted
+
+    def place_scene(self, rng: np.random.Generator | None = None) -> None:
+        """Start a new episode: arm home, gripper open, chip and plate at random places on the table."""
+        rng = self._rng if rng is None else rng
+        while True:
+            chip_xy = np.array([rng.uniform(0.30, 0.48), rng.uniform(-0.20, 0.20)])
+            plate_xy = np.array([rng.uniform(0.30, 0.50), rng.uniform(-0.25, 0.25)])
+            if np.linalg.norm(chip_xy - plate_xy) > 0.18:
+                break
+        yaw = rng.uniform(-0.6, 0.6)
+        with self._lock:
+            self._joints = HOME_JOINTS.copy()
+            self._joint_target = HOME_JOINTS.copy()
+            self._velocities = np.zeros(6)
+            self._gripper = self._gripper_target = GRIPPER_OPEN
+            self._grasp_offset = None
+            self._chip = transform(rot_z(yaw), [chip_xy[0], chip_xy[1], CHIP_SIZE[2] / 2])
+            self._plate = np.array([plate_xy[0], plate_xy[1], 0.0])
+            self._halted = False
+            self._tcp_velocity[:] = 0.0
+            self._tcp_accel[:] = 0.0
+            self._snapshot = self._make_snapshot(now_ns(), None)  # readers see the new scene at once
+
+    # ---- physics ---------------------------------------------------------------------------------------
+    def _run(self) -> None:
+        ticker = Ticker(PHYSICS_HZ)
+        dt = 1.0 / PHYSICS_HZ
+        while ticker.wait(self._stop):
+            with self._stepped:
+                contact = self._step(dt)
+                self._snapshot = self._make_snapshot(now_ns(), contact)
+                self._stepped.notify_all()
+
+    def _step(self, dt: float) -> TactileContact | None:
+        old_tcp = tcp_pose(self._joints)[:3, 3]
+        delta = self._joint_target - self._joints
+        # scale all joints together so the arm moves along a straight line in joint space
+        scale = max(1.0, float(np.max(np.abs(delta))) / (self.max_joint_speed * dt))
+        step = delta / scale
+        self._joints = self._joints + step
+        self._velocities = step / dt
+        tcp = tcp_pose(self._joints)
+        velocity = (tcp[:3, 3] - old_tcp) / dt
+        self._tcp_accel = 0.8 * self._tcp_accel + 0.2 * (velocity - self._tcp_velocity) / dt
+        self._tcp_velocity = velocity
+
+        extent = self._chip_width_between_fingers(tcp)
+        width_units = None if extent is None else extent * 1e3 / GRIPPER_MM_PER_UNIT
+        held = self._grasp_offset is not None
+        direction = np.sign(self._gripper_target - self._gripper)
+        self._gripper += direction * min(abs(self._gripper_target - self._gripper), self.gripper_speed * dt)
+        if width_units is not None and self._gripper <= width_units:
+            # the fingers stop on the chip: the commanded squeeze past contact presses the gel
+            self._gripper = width_units
+            if not held:
+                self._grasp_offset = np.linalg.inv(tcp) @ self._chip
+                held = True
+        if held and self._gripper_target > _or(width_units, self._gripper) + 10.0:
+            self._release(tcp)
+            held = False
+        if held:
+            assert self._grasp_offset is not None
+            self._chip = tcp @ self._grasp_offset
+            return self._contact(tcp, _or(width_units, self._gripper))
+        return None
+
+    def _chip_width_between_fingers(self, tcp: np.ndarray) -> float | None:
+        """The chip's extent along the fingers' closing axis if it sits between the pads, else None."""
+        local = self._grasp_offset if self._grasp_offset is not None else np.linalg.inv(tcp) @ self._chip
+        x, y, z = local[:3, 3]
+        half = np.array(CHIP_SIZE) / 2
+        closing_axis = local[:3, :3].T @ np.array([0.0, 1.0, 0.0])  # tool y in the chip frame
+        extent = float(2 * np.sum(np.abs(closing_axis) * half))
+        pad_half_height = 0.012  # the finger pads span ~24 mm along the tool z axis
+        opening = self._gripper * GRIPPER_MM_PER_UNIT * 1e-3
+        between = abs(x) < 0.02 and abs(z) < pad_half_height and abs(y) + extent / 2 <= opening / 2 + 0.002
+        return extent if between or self._grasp_offset is not None else None
+
+    def _release(self, tcp: np.ndarray) -> None:
+        self._grasp_offset = None
+        # drop onto the plate or the table, keeping the chip's heading
+        xy = self._chip[:2, 3]
+        on_plate = np.linalg.norm(xy - self._plate[:2]) < PLATE_RADIUS
+        z = CHIP_SIZE[2] / 2 + (0.004 if on_plate else 0.0)
+        yaw = float(np.arctan2(self._chip[1, 0], self._chip[0, 0]))
+        self._chip = transform(rot_z(yaw), [xy[0], xy[1], z])
+
+    def _contact(self, tcp: np.ndarray, width_units: float) -> TactileContact:
+        squeeze_mm = max(0.0, (width_units - self._gripper_target) * GRIPPER_MM_PER_UNIT)
+        depth = min(MAX_PRESS_MM, 0.08 + PRESS_MM_PER_SQUEEZE_MM * squeeze_mm)
+        # load on the gel: gravity plus the chip's inertia, expressed in the tool frame (x, z span the pad)
+        load = (np.array([0.0, 0.0, -9.81]) - self._tcp_accel) / 9.81
+        load_tool = tcp[:3, :3].T @ load
+        shear = (SHEAR_MM_PER_G * float(load_tool[0]), SHEAR_MM_PER_G * float(load_tool[2]))
+        assert self._grasp_offset is not None
+        cx, _, cz = self._grasp_offset[:3, 3]
+        center = (0.5 + float(cx) / GEL_WIDTH_M, 0.5 + float(cz) / GEL_HEIGHT_M)
+        return TactileContact(depth_mm=depth, shear_mm=shear, center=center, radius=0.22)
+
+    def _make_snapshot(self, t_ns: int, contact: TactileContact | None) -> WorldSnapshot:
+        return WorldSnapshot(
+            t_ns=t_ns,
+            joints=self._joints.copy(),
+            joint_velocities=self._velocities.copy(),
+            link_poses=link_poses(self._joints),
+            tcp_pose=tcp_pose(self._joints),
+            gripper_position=float(self._gripper),
+            gripper_target=float(self._gripper_target),
+            chip_pose=self._chip.copy(),
+            chip_size=CHIP_SIZE,
+            chip_grasped=self._grasp_offset is not None,
+            plate_position=self._plate.copy(),
+            plate_radius=PLATE_RADIUS,
+            contact=contact,
+        )
+
+    def step_for_test(self, seconds: float) -> WorldSnapshot:
+        """Advance the physics synchronously (no thread), for tests and offline scripts."""
+        dt = 1.0 / PHYSICS_HZ
+        t = self._snapshot.t_ns
+        with self._stepped:
+            for _ in range(round(seconds * PHYSICS_HZ)):
+                contact = self._step(dt)
+                t += int(dt * 1e9)
+                self._snapshot = self._make_snapshot(t, contact)
+            self._stepped.notify_all()
+        return self._snapshot
+
+
+def _or(width_units: float | None, fallback: float) -> float:
+    return fallback if width_units is None else width_units

@@ -1,0 +1,1 @@
+"""The bundled VTAM trainer and policy inference (see the trainer issue)."""

@@ -1,0 +1,3 @@
+from vtam.cli import main
+
+main()

@@ -1,0 +1,99 @@
+"""`vtam`: the project's one command line. Subcommands are a contract other tools script against.
+
+vtam record --out DIR --episodes N --seconds S --task NAME   record N episodes on the (simulated) rig
+vtam record --recover FILE                                  repair a truncated episode in place
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+
+@dataclass
+class Record:
+    """Record teleoperation episodes into one MCAP file each (the simulated rig unless --rig says otherwise)."""
+
+    out: Path = Path("recordings")
+    """Folder the episodes go into (created if missing); interrupted episodes in it are recovered first."""
+    episodes: int = 1
+    """How many episodes to record back to back."""
+    seconds: float = 10.0
+    """Length of each episode in seconds (the scripted sim operator needs about 10 s per pick and place)."""
+    task: str = "pick_place_chip"
+    """Task name, recorded in every episode and used in the file names."""
+    instruction: str = "pick up the chip and place it on the plate"
+    """The language instruction for the task."""
+    operator: str | None = None
+    """Who is recording (defaults to the login name)."""
+    rig: Path | None = None
+    """A rig TOML file naming the devices (default: the built-in simulated rig)."""
+    seed: int = 0
+    """Seed of the simulated scenes (object placement, sensor noise)."""
+    reset_seconds: float = 0.0
+    """Pause between episodes."""
+    jpeg_quality: int = 90
+    """JPEG quality of the camera streams."""
+    min_free_gb: float = 1.0
+    """Refuse to start recording with less free disk than this."""
+    recover: Path | None = None
+    """Instead of recording: repair this truncated episode file in place (the original is kept aside)."""
+
+    def run(self) -> int:
+        from collect.config import ConfigError, RigConfig
+        from collect.devices import DeviceError
+        from collect.recorder.recorder import RecorderError, RecorderSettings
+        from collect.recorder.recover import RecoveryError
+        from collect.session import SessionPlan, record_episodes, recover_episode
+
+        if self.recover is not None:
+            try:
+                report = recover_episode(self.recover)
+            except (RecoveryError, OSError) as e:
+                print(f"error: {e}", file=sys.stderr)
+                return 2
+            print(report.summary())
+            return 0
+        if self.episodes < 1 or self.seconds <= 0:
+            print("error: --episodes must be >= 1 and --seconds > 0", file=sys.stderr)
+            return 2
+        try:
+            rig = RigConfig.from_toml(self.rig) if self.rig is not None else RigConfig(seed=self.seed)
+            plan = SessionPlan(
+                out=self.out,
+                episodes=self.episodes,
+                seconds=self.seconds,
+                task=self.task,
+                instruction=self.instruction,
+                seed=self.seed,
+                reset_seconds=self.reset_seconds,
+            )
+            if self.operator is not None:
+                plan.operator = self.operator
+            settings = RecorderSettings(
+                jpeg_quality=self.jpeg_quality, min_free_bytes=int(self.min_free_gb * 2**30)
+            )
+            results = record_episodes(plan, rig, settings)
+        except (ConfigError, DeviceError, RecorderError, OSError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print("interrupted: the episode in progress was kept", file=sys.stderr)
+            return 130
+        ok = sum(1 for r in results if r.outcome.stop_reason == "completed")
+        print(f"recorded {ok}/{self.episodes} episodes into {self.out}")
+        return 0 if ok == self.episodes else 1
+
+
+Command = Annotated[Record, tyro.conf.subcommand("record")]
+
+
+def main(argv: list[str] | None = None) -> None:
+    command = tyro.cli(Command | Annotated[None, tyro.conf.Suppress], args=argv, prog="vtam")
+    if command is None:
+        sys.exit(2)
+    sys.exit(command.run())

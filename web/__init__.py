@@ -1,0 +1,1 @@
+"""The Viser app (see the web issue); no torch here."""
