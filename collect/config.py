@@ -78,7 +78,7 @@ class SimTactileConfig:
     rate_hz: float = 25.0  # the GelSight Mini's native rate; it is not 30 Hz
     latency_ms: float = 40.0
     jitter_ms: float = 2.0
-    drop_probability: float = 0.01
+    drop_probability: float = 0.005
     clock_offset_ms: float = -7.0
 
     def build(self, role: Role, ctx: BuildContext) -> Device:

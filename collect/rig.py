@@ -141,10 +141,10 @@ class Rig:
         while not self._stop.is_set():
             try:
                 sample = device.read(timeout_s=1.0)
-            except DeviceError as e:
+            except Exception as e:  # a failing driver is reported and retried; it never ends the loop
                 if self._stop.is_set():
                     return
-                self.errors[role] = str(e)
+                self.errors[role] = str(e) if isinstance(e, DeviceError) else f"{device.name} failed: {e!r}"
                 time.sleep(backoff)
                 backoff = min(2.0, backoff * 2)
                 continue

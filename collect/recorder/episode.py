@@ -111,6 +111,9 @@ def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
     """Write-then-rename, so a reader (or a crash) never sees half a sidecar."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)  # mkstemp creates 0600; a sidecar is as readable as its episode
         with os.fdopen(fd, "w") as f:
             json.dump(data, f, indent=2, sort_keys=True)
             f.flush()

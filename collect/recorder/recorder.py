@@ -61,6 +61,7 @@ class RecorderSettings:
     flush_interval_s: float = 0.5  # a chunk is closed at least this often: a crash loses at most this much
     fsync: bool = True  # also push each flushed chunk to the disk, surviving power loss
     min_free_bytes: int = 1 << 30  # refuse to start below this much free space
+    planned_margin: float = 1.5  # ... or below this many times the planned episode's estimated size (0: off)
     reserve_bytes: int = 128 << 20  # stop cleanly when free space falls below this during a recording
 
 
@@ -90,6 +91,7 @@ class _Active:
         self.counts: dict[str, int] = {s.name: 0 for s in streams}
         self.failure: str | None = None
         self.failure_reason = ""
+        self.broken = False  # the file could not be finished and was sealed at its last whole chunk
         self.encode_errors = 0
         self.started_ns = now_ns()
 
@@ -197,12 +199,12 @@ class Recorder:
             self._writer = None
             report = SyncReport.build(list(active.accumulators.values()))
             file = active.file
-            if active.failure is None:
+            if not active.broken:
                 try:
                     file.finish(outcome, report.to_dict())
                 except OSError as e:
                     self._fail(active, e)
-            status = "complete" if active.failure is None else "interrupted"
+            status = "interrupted" if active.broken else "complete"
             if active.failure is not None:
                 outcome.notes = (outcome.notes + f"\n[recorder] {active.failure}").strip()
             result = EpisodeResult(
@@ -315,18 +317,24 @@ class Recorder:
                     last_flush = time.monotonic()
                     free = shutil.disk_usage(file.path.parent).free
                     if free < self.settings.reserve_bytes:
-                        reserve = self.settings.reserve_bytes >> 20
-                        self._fail(
-                            active,
-                            OSError(errno.ENOSPC, f"{free >> 20} MiB left, below the {reserve} MiB reserve"),
-                        )
+                        self._low_disk(active, free)
             except OSError as e:
                 self._fail(active, e)
+
+    def _low_disk(self, active: _Active, free: int) -> None:
+        """Free space fell below the reserve: stop taking samples; stop() then finishes the file normally."""
+        reserve = self.settings.reserve_bytes >> 20
+        active.failure_reason = "disk_full"
+        active.failure = (
+            f"the disk holding {active.file.path.parent} is nearly full ({free >> 20} MiB left, below the "
+            f"{reserve} MiB reserve); the episode was stopped and kept. Free space and record again"
+        )
 
     def _fail(self, active: _Active, error: OSError) -> None:
         """Stop writing after `error`, keeping a valid file: cut back to the last whole chunk and seal it."""
         disk_full = error.errno in (errno.ENOSPC, errno.EDQUOT)
         active.failure_reason = "disk_full" if disk_full else "write_error"
+        active.broken = True
         where = active.file.path
         if disk_full:
             active.failure = (
@@ -337,16 +345,15 @@ class Recorder:
         offset = active.file.abandon()
         try:
             seal(where, offset)
-        except OSError as e:
-            active.failure += (
-                f"; sealing the file also failed ({e.strerror}): run `vtam record --recover {where}`"
-            )
+        except (OSError, ValueError, RecoveryError) as e:
+            active.failure += f"; sealing the file also failed ({e}): run `vtam record --recover {where}`"
 
     def _check_free_space(self, folder: Path, planned_seconds: float | None) -> None:
         free = shutil.disk_usage(folder).free
         need = self.settings.min_free_bytes
-        if planned_seconds is not None:
-            need = max(need, int(self.estimated_bytes_per_second() * planned_seconds * 1.5))
+        if planned_seconds is not None and self.settings.planned_margin > 0:
+            planned = self.estimated_bytes_per_second() * planned_seconds * self.settings.planned_margin
+            need = max(need, int(planned))
         if free < need:
             raise RecorderError(
                 f"only {free / 2**30:.2f} GiB free in {folder}, need {need / 2**30:.2f} GiB to record; "

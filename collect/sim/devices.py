@@ -106,7 +106,10 @@ class SimCamera(_SimDevice):
         self._seed = seed
         from collect.sim.render import CameraModel, SceneRenderer
 
-        self._renderer = SceneRenderer(CameraModel.d455_color(config.width, config.height))
+        # the front camera never moves: its static background is drawn once and reused
+        self._renderer = SceneRenderer(
+            CameraModel.d455_color(config.width, config.height), static_camera=role != "wrist"
+        )
         self._clock: _SensorClock | None = None
 
     def streams(self) -> list[StreamInfo]:

@@ -26,8 +26,10 @@ from collect.sim.state import GRIPPER_MM_PER_UNIT, GRIPPER_OPEN, TactileContact,
 PHYSICS_HZ = 100.0
 CHIP_SIZE = (0.050, 0.035, 0.006)  # m: the chip is gripped across its 35 mm side
 PLATE_RADIUS = 0.06
-GEL_WIDTH_M = 0.0192  # the GelSight Mini's 320 px image spans ~19 mm at ~0.06 mm/px
-GEL_HEIGHT_M = 0.0144
+# the span of the finger pad that maps onto the gel image (the gel itself is ~19 x 14 mm; objects held off the
+# pad's centre press it off-centre, but stay on the image)
+GEL_WIDTH_M = 0.032
+GEL_HEIGHT_M = 0.024
 PRESS_MM_PER_SQUEEZE_MM = 0.25  # gel press depth per mm of gripper closing commanded past first contact
 MAX_PRESS_MM = 1.5
 SHEAR_MM_PER_G = 0.15  # tangential gel displacement per 1 g of load on the chip
