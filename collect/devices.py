@@ -64,6 +64,7 @@ class ArmState:
     mode: int = 0  # controller mode (xArm: 0 position, 1 servo, 2 free drive, ...)
     state: int = 0  # controller state (xArm: 0/1/2 ready or moving, 3 paused, 4 stopped)
     error_code: int = 0  # controller error, 0 when none
+    link_poses: tuple[np.ndarray, ...] | None = None  # 4x4 base-frame poses of link_base..link6, if the driver has them
 
 
 @dataclass(frozen=True, slots=True)

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
+from collect import __version__
 from collect.clock import now_ns
 from collect.config import RigConfig
 from collect.devices import DeviceError
@@ -48,12 +49,6 @@ class SessionPlan:
     seed: int = 0
     reset_seconds: float = 0.0
     extra: dict[str, str] = field(default_factory=dict)
-
-
-def software_version() -> str:
-    from vtam import __version__
-
-    return __version__
 
 
 def recover_folder(folder: Path, *, log: Callable[[str], None] = print) -> list[RecoveryReport]:
@@ -118,9 +113,9 @@ def record_episodes(
                 instruction=plan.instruction,
                 operator=plan.operator,
                 rig=rig_config.to_dict(),
-                software_version=software_version(),
+                software_version=__version__,
                 start_time_ns=start,
-                extra={"kind": "demo", "index": str(index), **plan.extra},
+                extra={"kind": "demo", "index": str(index), "seed": str(plan.seed), **plan.extra},
             )
             recorder.start(path, info, planned_seconds=plan.seconds)
             log(f"[{index + 1}/{plan.episodes}] recording {path.name} for {plan.seconds:g} s")

@@ -7,6 +7,7 @@ import shutil
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from mcap.reader import make_reader
@@ -19,7 +20,7 @@ from collect.recorder.episode import EpisodeInfo, Outcome, read_sidecar
 from collect.recorder.messages import decode_image
 from collect.recorder.recorder import Recorder, RecorderError, RecorderSettings
 from collect.recorder.recover import is_complete
-from collect.sim.kinematics import HOME_JOINTS, tcp_pose
+from collect.kinematics import HOME_JOINTS, link_poses, tcp_pose
 
 STREAMS = [
     StreamInfo("front", "image", 30.0, width=64, height=48),
@@ -45,7 +46,12 @@ def feed(recorder: Recorder, n: int, t0: int) -> dict[str, list]:
         stamp = Stamp(capture_ns=capture, receive_ns=capture + 3_000_000 + k, seq=k + 1)
         samples: dict[str, Sample] = {
             "arm": ArmState(
-                stamp, HOME_JOINTS + 0.001 * k, np.full(6, 0.1 * k), pose[:3, 3] + 0.001 * k, pose[:3, :3]
+                stamp,
+                HOME_JOINTS + 0.001 * k,
+                np.full(6, 0.1 * k),
+                pose[:3, 3] + 0.001 * k,
+                pose[:3, :3],
+                link_poses=link_poses(HOME_JOINTS + 0.001 * k),
             ),
         }
         if k % 3 == 0:
@@ -183,3 +189,23 @@ def test_sink_never_blocks_and_counts_its_own_drops(tmp_path: Path) -> None:
     assert front.recorder_dropped > 0
     assert front.recorder_dropped + result.counts["front"] == 2000
     assert elapsed < 2.0  # 2000 calls that never wait on the encoder
+
+
+def test_depth_is_recorded_losslessly_when_the_camera_has_it(tmp_path: Path) -> None:
+    streams = [StreamInfo("front", "image", 30.0, width=64, height=48, has_depth=True)]
+    rng = np.random.default_rng(0)
+    depths = [rng.integers(300, 4000, size=(48, 64), dtype=np.uint16) for _ in range(5)]
+    with Recorder(streams) as recorder:
+        recorder.start(tmp_path / "ep.mcap", EpisodeInfo(episode_id="d", task="t"))
+        t0 = now_ns()
+        for k, depth in enumerate(depths):
+            recorder.sink("front", Frame(Stamp(t0 + k, t0 + k + 5, k + 1), image(k, 48, 64), depth=depth))
+        result = recorder.stop()
+    assert result.counts["front"] == 5
+    got = read_all(tmp_path / "ep.mcap")
+    assert len(got["/front/image"]) == 5 and len(got["/front/depth"]) == 5
+    for (_, message, decoded), depth in zip(sorted(got["/front/depth"], key=lambda m: m[1].sequence), depths, strict=True):
+        assert decoded.format == "png"
+        back = cv2.imdecode(np.frombuffer(decoded.data, np.uint8), cv2.IMREAD_UNCHANGED)
+        assert back is not None and back.dtype == np.uint16
+        np.testing.assert_array_equal(back, depth)

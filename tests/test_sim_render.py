@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from collect.sim.kinematics import link_poses, tcp_pose
+from collect.kinematics import link_poses, tcp_pose
 from collect.sim.render import (
     CHIP_COLOR,
     CameraModel,

@@ -6,6 +6,7 @@ vtam record --recover FILE                                  repair a truncated e
 
 from __future__ import annotations
 
+import secrets
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,8 +33,8 @@ class Record:
     """Who is recording (defaults to the login name)."""
     rig: Path | None = None
     """A rig TOML file naming the devices (default: the built-in simulated rig)."""
-    seed: int = 0
-    """Seed of the simulated scenes (object placement, sensor noise)."""
+    seed: int | None = None
+    """Seed of the simulated scenes (object placement, sensor noise); default: a fresh one, recorded."""
     reset_seconds: float = 0.0
     """Pause between episodes."""
     jpeg_quality: int = 90
@@ -61,15 +62,19 @@ class Record:
         if self.episodes < 1 or self.seconds <= 0:
             print("error: --episodes must be >= 1 and --seconds > 0", file=sys.stderr)
             return 2
+        if not 1 <= self.jpeg_quality <= 100:
+            print("error: --jpeg-quality must be between 1 and 100", file=sys.stderr)
+            return 2
+        seed = self.seed if self.seed is not None else secrets.randbelow(2**31)
         try:
-            rig = RigConfig.from_toml(self.rig) if self.rig is not None else RigConfig(seed=self.seed)
+            rig = RigConfig.from_toml(self.rig) if self.rig is not None else RigConfig(seed=seed)
             plan = SessionPlan(
                 out=self.out,
                 episodes=self.episodes,
                 seconds=self.seconds,
                 task=self.task,
                 instruction=self.instruction,
-                seed=self.seed,
+                seed=seed,
                 reset_seconds=self.reset_seconds,
             )
             if self.operator is not None:

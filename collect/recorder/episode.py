@@ -4,6 +4,7 @@ Layout of `<name>.mcap` (protobuf encoding throughout; log_time = host receive t
 capture time mapped to the host clock, sequence = the device's frame counter, truncated to 32 bits):
 
     /front/image, /wrist/image   foxglove.CompressedImage (JPEG)
+    /<camera>/depth              foxglove.CompressedImage (16-bit PNG, millimetres; cameras with depth on)
     /tactile/image               foxglove.CompressedImage (JPEG q95, see `recorder.TACTILE_JPEG_QUALITY`)
     /arm/state                   vtam.ArmState       (~100 Hz)
     /tf                          foxglove.FrameTransforms (the arm's links, with each arm state)
@@ -41,6 +42,10 @@ CHUNK_SIZE = 1 << 20  # ~1 MiB chunks: large enough to compress, small enough to
 def topic_for(stream: StreamInfo) -> str:
     suffix = {"image": "image", "tactile": "image", "arm": "state", "gripper": "state", "teleop": "command"}
     return f"/{stream.name}/{suffix[stream.kind]}"
+
+
+def depth_topic(stream: StreamInfo) -> str:
+    return f"/{stream.name}/depth"
 
 
 TF_TOPIC = "/tf"
@@ -153,6 +158,8 @@ class EpisodeFile:
                 "teleop": messages.TeleopCommandMsg,
             }[stream.kind]
             self._register(topic_for(stream), cls)
+            if stream.has_depth:
+                self._register(depth_topic(stream), messages.CompressedImage)
             if stream.kind == "arm":
                 self._register(TF_TOPIC, messages.FrameTransforms)
         self._writer.add_metadata("episode", info.to_metadata())

@@ -31,6 +31,7 @@ from collect.recorder import messages
 from collect.recorder.diagnostics import StreamAccumulator, SyncReport
 from collect.recorder.episode import (
     TF_TOPIC,
+    depth_topic,
     EpisodeFile,
     EpisodeInfo,
     Outcome,
@@ -103,6 +104,7 @@ class Recorder:
         self.streams = streams
         self.settings = settings or RecorderSettings()
         self._by_name = {s.name: s for s in streams}
+        self._primary_topics = {topic_for(s): s.name for s in streams}
         rate = sum(s.rate_hz for s in streams)
         size = max(64, int(rate * self.settings.queue_seconds))
         self._encode_q: queue.Queue[tuple[_Active, StreamInfo, Sample] | None] = queue.Queue(maxsize=size)
@@ -166,10 +168,11 @@ class Recorder:
             info.start_time_ns = info.start_time_ns or now_ns()
             if not info.streams:
                 info.streams = [asdict(s) | {"topic": topic_for(s)} for s in self.streams]
-            write_json_atomic(sidecar_path(path), episode_sidecar(info, status="recording"))
             try:
+                write_json_atomic(sidecar_path(path), episode_sidecar(info, status="recording"))
                 file = EpisodeFile(path, info, self.streams)
             except OSError as e:
+                sidecar_path(path).unlink(missing_ok=True)
                 raise RecorderError(
                     f"cannot create {path}: {e.strerror}; check the folder is writable"
                 ) from e
@@ -278,15 +281,23 @@ class Recorder:
             if not ok:
                 raise ValueError(f"cv2 could not encode a {sample.rgb.shape} frame")
             data = messages.compressed_image(sample, frame_id=stream.name, data=buf.tobytes(), fmt="jpeg")
-            return [(topic, s.receive_ns, s.capture_ns, s.seq, data)]
+            out = [(topic, s.receive_ns, s.capture_ns, s.seq, data)]
+            if sample.depth is not None and stream.has_depth:
+                # depth in millimetres as a 16-bit PNG: lossless, and what Foxglove decodes as a depth image
+                ok, png = cv2.imencode(".png", sample.depth.astype(np.uint16), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+                if not ok:
+                    raise ValueError(f"cv2 could not encode a {sample.depth.shape} depth frame")
+                depth = messages.compressed_image(sample, frame_id=stream.name, data=png.tobytes(), fmt="png")
+                out.append((depth_topic(stream), s.receive_ns, s.capture_ns, s.seq, depth))
+            return out
         if isinstance(sample, ArmState):
-            from collect.sim.kinematics import link_poses, tcp_pose
-
-            tf = messages.frame_transforms(s.capture_ns, link_poses(sample.joints), tcp_pose(sample.joints))
-            return [
-                (topic, s.receive_ns, s.capture_ns, s.seq, messages.arm_state(sample)),
-                (TF_TOPIC, s.receive_ns, s.capture_ns, s.seq, tf),
-            ]
+            out = [(topic, s.receive_ns, s.capture_ns, s.seq, messages.arm_state(sample))]
+            if sample.link_poses is not None:
+                tcp = np.eye(4)
+                tcp[:3, :3], tcp[:3, 3] = sample.tcp_rotation, sample.tcp_position
+                tf = messages.frame_transforms(s.capture_ns, sample.link_poses, tcp)
+                out.append((TF_TOPIC, s.receive_ns, s.capture_ns, s.seq, tf))
+            return out
         if isinstance(sample, GripperState):
             return [(topic, s.receive_ns, s.capture_ns, s.seq, messages.gripper_state(sample))]
         if isinstance(sample, TeleopCommand):
@@ -309,8 +320,8 @@ class Recorder:
                 if item is not _TICK and item[0] is active:
                     topic, log_time, publish_time, seq, data = item[1]
                     file.write(topic, log_time, publish_time, seq, data)
-                    stream = topic.split("/")[1]
-                    if stream in active.counts:
+                    stream = self._primary_topics.get(topic)
+                    if stream is not None:  # one count per sample, not per message (arm -> state + tf)
                         active.counts[stream] += 1
                 if time.monotonic() - last_flush >= self.settings.flush_interval_s:
                     file.flush(fsync=self.settings.fsync)

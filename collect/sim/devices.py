@@ -10,11 +10,12 @@ from __future__ import annotations
 import threading
 from typing import TYPE_CHECKING
 
+import cv2
 import numpy as np
 
 from collect.clock import ClockMapper, Ticker, now_ns, sleep_until_ns
 from collect.devices import ArmState, DeviceError, Frame, GripperState, Role, Stamp, StreamInfo
-from collect.sim.kinematics import DEFAULT_WORKSPACE, JOINT_LIMITS, IKError
+from collect.kinematics import DEFAULT_WORKSPACE, JOINT_LIMITS, IKError
 
 if TYPE_CHECKING:
     from collect.config import SimArmConfig, SimCameraConfig, SimGripperConfig, SimTactileConfig
@@ -22,6 +23,26 @@ if TYPE_CHECKING:
     from collect.sim.world import SimWorld
 
 _DRIFT_PPM = 20.0  # device crystal drift relative to the host
+_NOISE_TILES, _NOISE_PAD = 4, 16
+
+
+class _SensorNoise:
+    """Cheap per-frame sensor noise: random windows into a few precomputed int8 tiles (~0.5 ms a frame).
+
+    Real cameras never deliver two identical frames; without this a still scene would compress to nothing and
+    understate episode sizes, and frame-differencing code would see an unrealistically clean signal.
+    """
+
+    def __init__(self, height: int, width: int, *, sigma: float, rng: np.random.Generator) -> None:
+        shape = (_NOISE_TILES, height + _NOISE_PAD, width + _NOISE_PAD, 3)
+        self._tiles = np.clip(np.round(rng.normal(0.0, sigma, shape)), -127, 127).astype(np.int8)
+        self._rng = rng
+        self._h, self._w = height, width
+
+    def __call__(self, rgb: np.ndarray) -> np.ndarray:
+        tile, dy, dx = self._rng.integers((0, 0, 0), (_NOISE_TILES, _NOISE_PAD + 1, _NOISE_PAD + 1))
+        window = self._tiles[tile, dy : dy + self._h, dx : dx + self._w]
+        return np.asarray(cv2.addWeighted(rgb, 1.0, window, 1.0, 0.0, dtype=cv2.CV_8U))
 
 
 class _SensorClock:
@@ -111,6 +132,7 @@ class SimCamera(_SimDevice):
             CameraModel.d455_color(config.width, config.height), static_camera=role != "wrist"
         )
         self._clock: _SensorClock | None = None
+        self._noise = _SensorNoise(config.height, config.width, sigma=1.5, rng=np.random.default_rng(seed + 7))
 
     def streams(self) -> list[StreamInfo]:
         c = self.config
@@ -143,7 +165,7 @@ class SimCamera(_SimDevice):
         assert self._clock is not None
         capture, seq = self._clock.wait_capture()
         snapshot = self.world.snapshot()
-        rgb = self._renderer.render(snapshot, self.camera_pose(snapshot))
+        rgb = self._noise(self._renderer.render(snapshot, self.camera_pose(snapshot)))
         return Frame(self._clock.deliver(capture, seq), rgb)
 
 
@@ -220,6 +242,7 @@ class SimArm(_SimDevice):
             mode=1,
             state=4 if self.world.halted else 2,
             error_code=0,
+            link_poses=snap.link_poses,
         )
 
     def command_pose(self, tcp_position: np.ndarray, tcp_rotation: np.ndarray) -> None:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from collect.sim.kinematics import TCP_OFFSET
+from collect.kinematics import TCP_OFFSET
 from collect.sim.state import GRIPPER_MM_PER_UNIT, GRIPPER_OPEN, WorldSnapshot
 
 NEAR_M = 0.01  # near plane: geometry closer than this to the camera is clipped away

@@ -91,12 +91,30 @@ class GelSightRenderer:
             return self.rest_positions.copy()
         return self.rest_positions + self._displacement(self.rest_positions, contact)
 
-    def render(self, contact: TactileContact | None, rng: np.random.Generator) -> np.ndarray:
-        """One (height, width, 3) uint8 RGB frame for `contact` (None: nothing touches the gel)."""
+    def render(
+        self,
+        contact: TactileContact | None,
+        rng: np.random.Generator,
+        *,
+        lighting: float | tuple[float, float, float] = 1.0,
+    ) -> np.ndarray:
+        """One (height, width, 3) uint8 RGB frame for `contact` (None: nothing touches the gel).
+
+        `lighting` scales the LEDs' light relative to calibration, one gain or one per R, G, B channel (each
+        channel is mostly one LED, so per-channel gains also change the brightness unevenly across the
+        image). A few % off 1 over a sequence imitates the slow drift of unlocked exposure or warming LEDs,
+        which flow code sees as false motion. The default leaves the frame, and the rng's draws, unchanged.
+        """
         clean = self._clean(contact)
         tile, dy, dx = rng.integers((0, 0, 0), (_NOISE_TILES, _NOISE_PAD + 1, _NOISE_PAD + 1))
         noise = self._noise[tile, dy : dy + self.height, dx : dx + self.width]
         gain = 1.0 + float(np.clip(rng.normal(0.0, _FLICKER_SIGMA), -_FLICKER_MAX, _FLICKER_MAX))
+        if isinstance(lighting, tuple):
+            if len(lighting) != 3:
+                raise ValueError(f"lighting takes one gain or three (R, G, B), got {len(lighting)}")
+            clean = clean * np.asarray(lighting, np.float32)  # sensor noise is added after: it does not scale
+        else:
+            gain *= lighting
         # One pass: clean * gain + noise, rounded and saturated to uint8.
         return cv2.addWeighted(clean, gain, noise, 1.0, 0.0, dtype=cv2.CV_8U)
 

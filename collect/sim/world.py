@@ -14,7 +14,7 @@ import numpy as np
 
 from collect.clock import Ticker, now_ns
 from collect.geometry import rot_z, transform
-from collect.sim.kinematics import (
+from collect.kinematics import (
     HOME_JOINTS,
     JOINT_LIMITS,
     ik,

@@ -1,4 +1,6 @@
-"""xArm6 kinematics from UFACTORY's published chain (see ../shared/xarm6/xarm6.yaml; numbers in metres/rad).
+"""xArm6 kinematics, shared by the simulator and the arm driver.
+
+From UFACTORY's published chain (see ../shared/xarm6/xarm6.yaml; numbers in metres and radians).
 
 Each joint's child frame sits at `origin` (xyz, then fixed-axis rpy) in its parent, then turns about its local
 z by the joint angle. At all-zero joints the flange is at (0.207, 0, 0.112) m, tool z pointing down.
