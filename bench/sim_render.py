@@ -14,7 +14,7 @@ import time
 import cv2
 import numpy as np
 
-from collect.sim.kinematics import link_poses, tcp_pose
+from collect.kinematics import link_poses, tcp_pose
 from collect.sim.render import CameraModel, SceneRenderer, front_camera_pose, wrist_camera_pose
 from collect.sim.state import WorldSnapshot
 
