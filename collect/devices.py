@@ -64,7 +64,9 @@ class ArmState:
     mode: int = 0  # controller mode (xArm: 0 position, 1 servo, 2 free drive, ...)
     state: int = 0  # controller state (xArm: 0/1/2 ready or moving, 3 paused, 4 stopped)
     error_code: int = 0  # controller error, 0 when none
-    link_poses: tuple[np.ndarray, ...] | None = None  # 4x4 base-frame poses of link_base..link6, if the driver has them
+    link_poses: tuple[np.ndarray, ...] | None = (
+        None  # 4x4 base-frame poses of link_base..link6, if the driver has them
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -83,6 +85,9 @@ class TeleopCommand:
     tcp_rotation: np.ndarray  # (3, 3) target orientation
     gripper: float  # target gripper position, 0 = closed, 850 = open
     joints: np.ndarray | None = None  # (6,) rad: a joint-space target, when the input produces one
+    sent_joints: np.ndarray | None = (
+        None  # (6,) rad: the joint target the arm driver actually sent (the action)
+    )
     source: str = ""  # which input produced it ("scripted", "web", "spacemouse", ...)
     meta: dict[str, str] = field(default_factory=dict)  # e.g. the scripted phase
 
@@ -125,12 +130,14 @@ class Arm(Device, Protocol):
         """Block until the next state sample of the report stream."""
         ...
 
-    def command_pose(self, tcp_position: np.ndarray, tcp_rotation: np.ndarray) -> None:
-        """Stream a Cartesian target; the driver enforces limits and the per-step clamp."""
+    def command_pose(self, tcp_position: np.ndarray, tcp_rotation: np.ndarray) -> np.ndarray | None:
+        """Stream a Cartesian target; the driver enforces limits and the per-step clamp.
+
+        Returns the joint target (6,) actually sent to the arm, or None when the command was rejected."""
         ...
 
-    def command_joints(self, joints: np.ndarray) -> None:
-        """Stream a joint-space target (rad); limits and the per-step clamp are enforced."""
+    def command_joints(self, joints: np.ndarray) -> np.ndarray | None:
+        """Stream a joint-space target (rad); limits and the per-step clamp are enforced. Returns what was sent."""
         ...
 
     def stop(self) -> None:

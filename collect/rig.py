@@ -16,6 +16,7 @@ import contextlib
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any, Protocol, runtime_checkable
 
 from collect.clock import Ticker, now_ns
@@ -172,13 +173,13 @@ class Rig:
                 if command is None:
                     continue
                 if command.joints is not None:
-                    arm.command_joints(command.joints)
+                    sent = arm.command_joints(command.joints)
                 else:
-                    arm.command_pose(command.tcp_position, command.tcp_rotation)
+                    sent = arm.command_pose(command.tcp_position, command.tcp_rotation)
                 if gripper is not None:
                     gripper.command(command.gripper)
             except Exception as e:  # losing the input must never leave the arm moving
                 self.errors["teleop"] = f"teleop failed ({e}); the arm was stopped"
                 self.emergency_stop()
                 continue
-            self._publish(teleop_stream, command)
+            self._publish(teleop_stream, replace(command, sent_joints=sent))

@@ -95,9 +95,8 @@ def interpolate(
     if v.ndim != 2 or len(v) != len(t):
         raise ValueError(f"values must be (N, D) with N = {len(t)} samples, got {v.shape}")
     grid = np.asarray(grid_ns, dtype=np.int64)
-    out = np.zeros((len(grid), v.shape[1]))
     if len(t) == 0:
-        return out, np.zeros(len(grid), bool)
+        return np.zeros((len(grid), v.shape[1])), np.zeros(len(grid), bool)
     if np.any(np.diff(t) < 0):
         raise ValueError("sample times must be sorted (sort the stream by capture time first)")
     right = np.clip(np.searchsorted(t, grid, side="left"), 0, len(t) - 1)
@@ -107,7 +106,7 @@ def interpolate(
     span = (t[right] - t[left]).astype(np.float64)
     w = np.where(span > 0, (grid - t[left]) / np.where(span > 0, span, 1.0), 0.0)
     w = np.clip(w, 0.0, 1.0)[:, None]
-    out = (1 - w) * v[left] + w * v[right]
+    out: np.ndarray = (1 - w) * v[left] + w * v[right]
     near = (np.abs(t[left] - grid) <= tolerance_ns) & (np.abs(t[right] - grid) <= tolerance_ns)
     valid = exact | (near & (t[left] <= grid) & (t[right] >= grid))
     return out, valid

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from collect.geometry import rotation_error, rpy_matrix, transform
-from collect.sim.kinematics import (
+from collect.kinematics import (
     DEFAULT_WORKSPACE,
     HOME_JOINTS,
     HOME_TCP_POSITION,
@@ -160,7 +160,6 @@ def test_ik_unreachable_target_raises_with_the_residual() -> None:
     with pytest.raises(IKError, match=r"\d+\.\d mm and \d+\.\d+ deg left") as caught:
         ik(target, HOME_JOINTS)
     error = caught.value
-    assert isinstance(error, ValueError)
     assert error.position_residual_m > 1.0  # the arm reaches ~0.7 m, the target is 2 m out
     assert f"{error.position_residual_m * 1e3:.1f} mm" in str(error)
     assert within_joint_limits(error.joints)

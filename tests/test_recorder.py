@@ -16,11 +16,11 @@ from mcap_protobuf.decoder import DecoderFactory
 from collect.clock import now_ns
 from collect.devices import ArmState, Frame, GripperState, Sample, Stamp, StreamInfo, TeleopCommand
 from collect.geometry import matrix_to_quat_xyzw
+from collect.kinematics import HOME_JOINTS, link_poses, tcp_pose
 from collect.recorder.episode import EpisodeInfo, Outcome, read_sidecar
 from collect.recorder.messages import decode_image
 from collect.recorder.recorder import Recorder, RecorderError, RecorderSettings
 from collect.recorder.recover import is_complete
-from collect.kinematics import HOME_JOINTS, link_poses, tcp_pose
 
 STREAMS = [
     StreamInfo("front", "image", 30.0, width=64, height=48),
@@ -58,7 +58,13 @@ def feed(recorder: Recorder, n: int, t0: int) -> dict[str, list]:
             samples["front"] = Frame(stamp, image(k, 48, 64))
             samples["gripper"] = GripperState(stamp, position=850.0 - k, target=800.0)
             samples["teleop"] = TeleopCommand(
-                stamp, pose[:3, 3], pose[:3, :3], gripper=400.0 + k, source="test", meta={"phase": f"p{k}"}
+                stamp,
+                pose[:3, 3],
+                pose[:3, :3],
+                gripper=400.0 + k,
+                sent_joints=HOME_JOINTS + 0.002 * k,
+                source="test",
+                meta={"phase": f"p{k}"},
             )
         if k % 4 == 0:
             samples["tactile"] = Frame(stamp, image(k + 100, 24, 32))
@@ -137,6 +143,8 @@ def test_round_trip_every_message(tmp_path: Path) -> None:
             elif isinstance(sample, TeleopCommand):
                 assert decoded.gripper == sample.gripper and decoded.phase == sample.meta["phase"]
                 assert decoded.source == "test" and decoded.tick == sample.stamp.seq
+                assert sample.sent_joints is not None
+                np.testing.assert_array_equal(decoded.sent_joints, sample.sent_joints)
     # one transform set per arm state: the links and the TCP
     assert len(got["/tf"]) == len(sent["arm"])
     tf = got["/tf"][0][2]
@@ -204,7 +212,9 @@ def test_depth_is_recorded_losslessly_when_the_camera_has_it(tmp_path: Path) -> 
     assert result.counts["front"] == 5
     got = read_all(tmp_path / "ep.mcap")
     assert len(got["/front/image"]) == 5 and len(got["/front/depth"]) == 5
-    for (_, message, decoded), depth in zip(sorted(got["/front/depth"], key=lambda m: m[1].sequence), depths, strict=True):
+    for (_, _, decoded), depth in zip(
+        sorted(got["/front/depth"], key=lambda m: m[1].sequence), depths, strict=True
+    ):
         assert decoded.format == "png"
         back = cv2.imdecode(np.frombuffer(decoded.data, np.uint8), cv2.IMREAD_UNCHANGED)
         assert back is not None and back.dtype == np.uint16

@@ -49,6 +49,7 @@ _FIELDS: dict[str, list[tuple[str, int, str]]] = {
         ("source", 6, "string"),
         ("phase", 7, "string"),  # the scripted operator's phase, empty otherwise
         ("tick", 8, "uint64"),  # control-loop tick; gaps are missed ticks
+        ("sent_joints", 9, "repeated double"),  # rad: the joint target the driver sent; empty if rejected
     ],
 }
 _TYPES = {
@@ -156,6 +157,7 @@ def teleop_command(sample: TeleopCommand) -> bytes:
         source=sample.source,
         phase=sample.meta.get("phase", ""),
         tick=sample.stamp.seq,
+        sent_joints=[] if sample.sent_joints is None else sample.sent_joints.tolist(),
     )
     return bytes(msg.SerializeToString())
 

@@ -31,10 +31,10 @@ from collect.recorder import messages
 from collect.recorder.diagnostics import StreamAccumulator, SyncReport
 from collect.recorder.episode import (
     TF_TOPIC,
-    depth_topic,
     EpisodeFile,
     EpisodeInfo,
     Outcome,
+    depth_topic,
     episode_sidecar,
     sidecar_path,
     topic_for,
@@ -284,7 +284,9 @@ class Recorder:
             out = [(topic, s.receive_ns, s.capture_ns, s.seq, data)]
             if sample.depth is not None and stream.has_depth:
                 # depth in millimetres as a 16-bit PNG: lossless, and what Foxglove decodes as a depth image
-                ok, png = cv2.imencode(".png", sample.depth.astype(np.uint16), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+                ok, png = cv2.imencode(
+                    ".png", sample.depth.astype(np.uint16), [cv2.IMWRITE_PNG_COMPRESSION, 1]
+                )
                 if not ok:
                     raise ValueError(f"cv2 could not encode a {sample.depth.shape} depth frame")
                 depth = messages.compressed_image(sample, frame_id=stream.name, data=png.tobytes(), fmt="png")

@@ -132,7 +132,9 @@ class SimCamera(_SimDevice):
             CameraModel.d455_color(config.width, config.height), static_camera=role != "wrist"
         )
         self._clock: _SensorClock | None = None
-        self._noise = _SensorNoise(config.height, config.width, sigma=1.5, rng=np.random.default_rng(seed + 7))
+        self._noise = _SensorNoise(
+            config.height, config.width, sigma=1.5, rng=np.random.default_rng(seed + 7)
+        )
 
     def streams(self) -> list[StreamInfo]:
         c = self.config
@@ -245,7 +247,7 @@ class SimArm(_SimDevice):
             link_poses=snap.link_poses,
         )
 
-    def command_pose(self, tcp_position: np.ndarray, tcp_rotation: np.ndarray) -> None:
+    def command_pose(self, tcp_position: np.ndarray, tcp_rotation: np.ndarray) -> np.ndarray | None:
         current = self.world.snapshot().tcp_pose[:3, 3]
         target = DEFAULT_WORKSPACE.clamp(np.asarray(tcp_position, dtype=float))
         step = target - current
@@ -257,12 +259,15 @@ class SimArm(_SimDevice):
             joints = self.world.solve_pose(target, tcp_rotation)
         except IKError as e:
             self.last_error = f"target pose unreachable: {e}"
-            return
-        self.world.set_joint_target(joints)
+            return None
+        return self.command_joints(joints)
 
-    def command_joints(self, joints: np.ndarray) -> None:
+    def command_joints(self, joints: np.ndarray) -> np.ndarray | None:
+        if self.world.halted:
+            return None
         q = np.clip(np.asarray(joints, dtype=float), JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
         self.world.set_joint_target(q)
+        return q
 
     def stop(self) -> None:
         self.world.halt()

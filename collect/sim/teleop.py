@@ -7,6 +7,7 @@ target at the control rate), so `vtam record` makes meaningful demonstrations wi
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -155,6 +156,6 @@ def simulate(
             state, GripperState(stamp, snap.gripper_position, snap.gripper_target), snap.t_ns
         )
         assert command is not None
-        arm.command_pose(command.tcp_position, command.tcp_rotation)
+        sent = arm.command_pose(command.tcp_position, command.tcp_rotation)
         gripper.command(command.gripper)
-        yield snap, command
+        yield snap, replace(command, sent_joints=sent)
