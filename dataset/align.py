@@ -12,7 +12,7 @@ decides, by policy, to drop the episode or keep the spans between gaps; nothing 
 
 The tactile stream runs at ~25 Hz, not 30: on the 30 Hz grid roughly one tactile frame in five is used by two
 consecutive ticks. That is expected and counted (`repeats`), not a gap: its tolerance is set from its own
-period, so a tick is never further than half a tactile period (+ jitter) from the frame it takes.
+period, and with no drops a tick is never further than half a tactile period (+ jitter) from its frame.
 """
 
 from __future__ import annotations
@@ -25,8 +25,12 @@ NS = 1_000_000_000
 
 
 def default_tolerance_ns(rate_hz: float, *, grid_hz: float = 30.0, jitter_ns: int = 5_000_000) -> int:
-    """Half the larger of the two periods, plus jitter: the largest offset a healthy stream produces."""
-    return int(0.5 * NS / min(rate_hz, grid_hz)) + jitter_ns
+    """One period of the slower of the stream and the grid, plus jitter.
+
+    A tick may take a sample up to about one frame away: a single dropped frame (even two in a row) is
+    bridged by its neighbour, as every recorder of this kind does, while a longer loss is a gap.
+    """
+    return int(NS / min(rate_hz, grid_hz)) + jitter_ns
 
 
 def make_grid(start_ns: int, end_ns: int, fps: float = 30.0) -> np.ndarray:

@@ -113,41 +113,46 @@ class Episode:
         return None
 
     def frames(self, stream: str, indices: Sequence[int]) -> Iterator[np.ndarray]:
-        """Decode the frames of `stream` at `indices` (into the capture-sorted samples), in that order.
-
-        Consecutive repeats (a slower stream on a faster grid) are decoded once.
-        """
-        topic = IMAGE_TOPICS[stream]
+        """Decode the frames of `stream` at `indices` (into the capture-sorted samples), in that order."""
         positions = self.streams[stream].position
-        wanted = [int(positions[i]) for i in indices]
-        if not wanted:
-            return
-        pending: dict[int, bytes] = {}
-        needed = set(wanted)
-        with self.path.open("rb") as f:
-            reader = make_reader(f)
-            messages = (m for _, _, m in reader.iter_messages(topics=[topic], log_time_order=True))
-            pos = -1
-            last_key, last_frame = -1, None
-            for key in wanted:
-                if key == last_key and last_frame is not None:
-                    yield last_frame
-                    continue
-                while key not in pending:
-                    try:
-                        message = next(messages)
-                    except StopIteration:
-                        raise EpisodeError(f"{self.path}: {topic} ended before frame {key}") from None
-                    pos += 1
-                    if pos in needed:
-                        pending[pos] = message.data
-                data = pending.pop(key)
+        return decode_frames(self.path, IMAGE_TOPICS[stream], [int(positions[i]) for i in indices])
+
+
+def decode_frames(path: Path, topic: str, positions: Sequence[int]) -> Iterator[np.ndarray]:
+    """Decode the images of `topic` at `positions` (their order in the file), yielding them in the order given.
+
+    Reads the topic once, front to back, holding only frames wanted later than their place in the file;
+    consecutive repeats (a slower stream on a faster grid) are decoded once.
+    """
+    wanted = [int(p) for p in positions]
+    if not wanted:
+        return
+    needed = set(wanted)
+    pending: dict[int, bytes] = {}
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        messages = (m for _, _, m in reader.iter_messages(topics=[topic], log_time_order=True))
+        pos = -1
+        last_key, last_frame = -1, None
+        for key in wanted:
+            if key == last_key and last_frame is not None:
+                yield last_frame
+                continue
+            while key not in pending:
                 try:
-                    frame = _decode_compressed(data)
-                except ValueError as e:
-                    raise EpisodeError(f"{self.path}: {topic} frame {key} is damaged: {e}") from e
-                last_key, last_frame = key, frame
-                yield frame
+                    message = next(messages)
+                except StopIteration:
+                    raise EpisodeError(f"{path}: {topic} ended before frame {key}") from None
+                pos += 1
+                if pos in needed:
+                    pending[pos] = message.data
+            data = pending.pop(key)
+            try:
+                frame = _decode_compressed(data)
+            except ValueError as e:
+                raise EpisodeError(f"{path}: {topic} frame {key} is damaged: {e}") from e
+            last_key, last_frame = key, frame
+            yield frame
 
 
 def _decode_compressed(payload: bytes) -> np.ndarray:

@@ -63,13 +63,14 @@ def test_dropped_frames_become_reported_gaps() -> None:
     assert "front" in report.describe() and "1.3" in report.describe()
 
 
-def test_single_lost_frame_is_a_one_tick_gap_at_most() -> None:
-    t = clock(30, 4)
+@pytest.mark.parametrize("lost", [1, 2])
+def test_one_or_two_lost_frames_are_bridged_by_their_neighbours(lost: int) -> None:
+    t = clock(30, 4, jitter_ms=1.0)
     grid = make_grid(int(t[0]), int(t[-1]))
     keep = np.ones(len(t), bool)
-    keep[50] = False
+    keep[50 : 50 + lost] = False
     a = align_nearest(t[keep], grid, default_tolerance_ns(30))
-    assert a.gap_ticks <= 1
+    assert a.gap_ticks == 0 and a.repeats == lost
 
 
 def test_interpolation_of_the_100hz_arm_is_exact_for_linear_motion() -> None:
@@ -88,7 +89,7 @@ def test_interpolation_refuses_to_bridge_a_long_gap() -> None:
     grid = make_grid(int(t[0]), int(t[-1]))
     _, valid = interpolate(t, np.zeros((len(t), 1)), grid, default_tolerance_ns(100))
     bad = runs(~valid)
-    assert len(bad) == 1 and 10 <= len(bad[0]) <= 13
+    assert len(bad) == 1 and 8 <= len(bad[0]) <= 13
 
 
 def test_common_span_and_empty_streams() -> None:

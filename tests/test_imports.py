@@ -3,8 +3,18 @@
 import subprocess
 import sys
 
-LIGHT = ["collect", "collect.rig", "collect.session", "collect.sim.devices", "collect.sim.render",
-         "collect.sim.tactile", "collect.recorder.recorder", "collect.recorder.recover", "web", "vtam.cli"]
+LIGHT = [
+    "collect",
+    "collect.rig",
+    "collect.session",
+    "collect.sim.devices",
+    "collect.sim.render",
+    "collect.sim.tactile",
+    "collect.recorder.recorder",
+    "collect.recorder.recover",
+    "web",
+    "vtam.cli",
+]
 
 
 def test_collect_and_web_import_without_torch() -> None:
