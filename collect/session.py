@@ -17,7 +17,7 @@ from typing import Protocol, runtime_checkable
 from collect import __version__
 from collect.clock import now_ns
 from collect.config import RigConfig
-from collect.devices import DeviceError
+from collect.devices import DeviceError, Frame
 from collect.recorder.episode import (
     EpisodeInfo,
     Outcome,
@@ -48,6 +48,7 @@ class SessionPlan:
     operator: str = field(default_factory=getpass.getuser)
     seed: int = 0
     reset_seconds: float = 0.0
+    calibrate_tactile: bool = False  # store each episode's first tactile frame as its no-contact reference
     extra: dict[str, str] = field(default_factory=dict)
 
 
@@ -118,6 +119,8 @@ def record_episodes(
                 extra={"kind": "demo", "index": str(index), "seed": str(plan.seed), **plan.extra},
             )
             recorder.start(path, info, planned_seconds=plan.seconds)
+            if plan.calibrate_tactile:
+                _store_tactile_reference(rig, recorder)
             log(f"[{index + 1}/{plan.episodes}] recording {path.name} for {plan.seconds:g} s")
             reason = "completed"
             try:
@@ -138,6 +141,22 @@ def record_episodes(
             if plan.reset_seconds > 0 and index + 1 < plan.episodes:
                 time.sleep(plan.reset_seconds)
     return results
+
+
+def _store_tactile_reference(rig: Rig, recorder: Recorder) -> None:
+    """The first tactile frame after the episode starts, stored as the calibration reference (the scene was
+    just reset, the gripper is open: nothing touches the gel)."""
+    for stream in rig.streams():
+        if stream.kind != "tactile":
+            continue
+        first = rig.latest(stream.name)
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            sample = rig.latest(stream.name)
+            if isinstance(sample, Frame) and sample is not first:
+                recorder.write_reference(stream.name, sample)
+                break
+            time.sleep(0.005)
 
 
 def _wait_until_live(rig: Rig, timeout_s: float = 10.0) -> None:

@@ -78,6 +78,7 @@ class Episode:
         str, np.ndarray
     ]  # tcp_position (N,3), tcp_rot6d (N,6), gripper (N,), sent_joints (N,6) NaN=rejected
     recovered: str | None = None  # what recovery did, when the file was truncated
+    tactile_reference: np.ndarray | None = None  # the calibration frame stored in the episode, if any
     warnings: list[str] = field(default_factory=list)
 
     @property
@@ -211,6 +212,10 @@ def _read(path: Path, recovered: str | None) -> Episode:
             if topics[topic] != schema:
                 raise EpisodeError(f"{path}: {topic} has schema {topics[topic]}, expected {schema}")
         metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        reference = None
+        if "/tactile/reference" in topics:
+            for _, _, message in reader.iter_messages(topics=["/tactile/reference"]):
+                reference = _decode_compressed(message.data)  # the last one taken wins
         times: dict[str, tuple[list[int], list[int], list[int]]] = {}
         arm: dict[str, list[Any]] = {"joints": [], "velocities": [], "tcp_position": [], "tcp_quat": []}
         grip: dict[str, list[float]] = {"position": [], "target": []}
@@ -254,6 +259,7 @@ def _read(path: Path, recovered: str | None) -> Episode:
         gripper=_sorted(streams["gripper"], {k: np.asarray(v, float) for k, v in grip.items()}),
         teleop=_sorted(streams["teleop"], tele),
         recovered=recovered,
+        tactile_reference=reference,
     )
     for name, stream in streams.items():
         if len(stream.capture_ns) == 0:

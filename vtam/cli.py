@@ -10,7 +10,7 @@ import secrets
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import tyro
 
@@ -37,6 +37,9 @@ class Record:
     """Seed of the simulated scenes (object placement, sensor noise); default: a fresh one, recorded."""
     reset_seconds: float = 0.0
     """Pause between episodes."""
+    calibrate_tactile: bool = False
+    """Store each episode's first tactile frame as the no-contact reference for the virtual force (nothing
+    may touch the gel when an episode starts); without it the converter picks contact-free frames itself."""
     jpeg_quality: int = 90
     """JPEG quality of the camera streams."""
     min_free_gb: float = 1.0
@@ -76,6 +79,7 @@ class Record:
                 instruction=self.instruction,
                 seed=seed,
                 reset_seconds=self.reset_seconds,
+                calibrate_tactile=self.calibrate_tactile,
             )
             if self.operator is not None:
                 plan.operator = self.operator
@@ -94,11 +98,75 @@ class Record:
         return 0 if ok == self.episodes else 1
 
 
-Command = Annotated[Record, tyro.conf.subcommand("record")]
+@dataclass
+class Convert:
+    """Convert recorded episodes (MCAP files or folders of them) into a LeRobot v3 dataset, all-or-nothing.
+
+    Every stream is resampled onto one grid of capture times; the virtual force is computed from the tactile
+    stream. A new dataset is created, or an existing one extended; until every episode is in, the dataset on
+    disk stays exactly as it was. Episodes already in the dataset (same file content) are skipped.
+    """
+
+    episodes: tyro.conf.Positional[tuple[Path, ...]]
+    """Episode files (.mcap) or folders holding them."""
+    dataset: Path
+    """The dataset folder to create or extend."""
+    action_space: Literal["joint", "ee"] = "joint"
+    """`joint`: absolute joint targets + gripper (7); `ee`: TCP position + 6-D rotation + gripper (10)."""
+    on_gap: Literal["drop-episode", "drop-span"] = "drop-episode"
+    """When a stream has a gap beyond tolerance: drop the whole episode, or keep the spans between gaps."""
+    min_span_s: float = 2.0
+    """With --on-gap drop-span: spans shorter than this are dropped too."""
+    force_method: str | None = None
+    """Virtual-force estimator: paper (Farneback), dis, or markers (default: the benchmark's winner)."""
+    codec: str = "h264"
+    """Video codec, a CPU encoder: h264 (libx264), libsvtav1, hevc, libaom-av1. Never 'auto'."""
+    fps: int = 30
+    """Frame rate of the dataset grid."""
+    workers: int | None = None
+    """Processes preparing episodes in parallel (default: one per core)."""
+
+    def run(self) -> int:
+        from dataset.convert import ConvertOptions, convert, find_episodes
+        from dataset.episode import EpisodeError
+
+        if not self.episodes:
+            print("error: name at least one episode file or folder to convert", file=sys.stderr)
+            return 2
+        try:
+            sources = find_episodes(list(self.episodes))
+            options = ConvertOptions(
+                fps=self.fps,
+                action_space=self.action_space,
+                on_gap=self.on_gap,
+                min_span_s=self.min_span_s,
+                force_method=self.force_method,
+                codec=self.codec,
+                workers=self.workers,
+            )
+            report = convert(sources, self.dataset, options, progress=_progress)
+        except (EpisodeError, ValueError, RuntimeError, OSError) as e:
+            print(f"\nerror: {e}\nthe dataset at {self.dataset} was left as it was", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print(f"\ninterrupted: the dataset at {self.dataset} was left as it was", file=sys.stderr)
+            return 130
+        print(report.summary())
+        return 0 if report.converted or all(e.status == "skipped" for e in report.episodes) else 1
+
+
+def _progress(name: str, done: int, total: int) -> None:
+    width = 30
+    filled = int(width * done / max(total, 1))
+    end = "\n" if done == total else ""
+    print(f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total} {name[:40]:<40}", end=end, flush=True)
+
+
+Command = (
+    Annotated[Record, tyro.conf.subcommand("record")] | Annotated[Convert, tyro.conf.subcommand("convert")]
+)
 
 
 def main(argv: list[str] | None = None) -> None:
-    command = tyro.cli(Command | Annotated[None, tyro.conf.Suppress], args=argv, prog="vtam")
-    if command is None:
-        sys.exit(2)
+    command: Record | Convert = tyro.cli(Command, args=argv, prog="vtam")
     sys.exit(command.run())

@@ -6,6 +6,7 @@ capture time mapped to the host clock, sequence = the device's frame counter, tr
     /front/image, /wrist/image   foxglove.CompressedImage (JPEG)
     /<camera>/depth              foxglove.CompressedImage (16-bit PNG, millimetres; cameras with depth on)
     /tactile/image               foxglove.CompressedImage (JPEG q95, see `recorder.TACTILE_JPEG_QUALITY`)
+    /tactile/reference           foxglove.CompressedImage (PNG): a no-contact calibration frame, if one was taken
     /arm/state                   vtam.ArmState       (~100 Hz)
     /tf                          foxglove.FrameTransforms (the arm's links, with each arm state)
     /gripper/state               vtam.GripperState
@@ -46,6 +47,11 @@ def topic_for(stream: StreamInfo) -> str:
 
 def depth_topic(stream: StreamInfo) -> str:
     return f"/{stream.name}/depth"
+
+
+def reference_topic(stream: StreamInfo) -> str:
+    """A tactile stream's no-contact calibration frame(s), written when the operator calibrates."""
+    return f"/{stream.name}/reference"
 
 
 TF_TOPIC = "/tf"
@@ -160,6 +166,8 @@ class EpisodeFile:
             self._register(topic_for(stream), cls)
             if stream.has_depth:
                 self._register(depth_topic(stream), messages.CompressedImage)
+            if stream.kind == "tactile":
+                self._register(reference_topic(stream), messages.CompressedImage)
             if stream.kind == "arm":
                 self._register(TF_TOPIC, messages.FrameTransforms)
         self._writer.add_metadata("episode", info.to_metadata())

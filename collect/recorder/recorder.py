@@ -36,6 +36,7 @@ from collect.recorder.episode import (
     Outcome,
     depth_topic,
     episode_sidecar,
+    reference_topic,
     sidecar_path,
     topic_for,
     write_json_atomic,
@@ -134,6 +135,22 @@ class Recorder:
             self._encode_q.put_nowait((active, self._by_name[stream], sample))
         except queue.Full:
             acc.count_recorder_drop()
+
+    def write_reference(self, stream: str, frame: Frame) -> None:
+        """Store a no-contact calibration frame of a tactile stream in the episode (lossless PNG); the
+        converter takes it as the virtual force's reference instead of guessing one from the episode."""
+        active = self._active
+        info = self._by_name.get(stream)
+        if active is None or info is None or info.kind != "tactile":
+            raise RecorderError(
+                f"cannot store a reference for {stream!r}: not recording a tactile stream by that name"
+            )
+        ok, png = cv2.imencode(".png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
+        if not ok:
+            raise RecorderError(f"cannot encode the {stream} reference frame {frame.rgb.shape}")
+        s = frame.stamp
+        data = messages.compressed_image(frame, frame_id=stream, data=png.tobytes(), fmt="png")
+        self._write_q.put((active, (reference_topic(info), s.receive_ns, s.capture_ns, s.seq, data)))
 
     # ---- episode lifecycle ------------------------------------------------------------------------------
     @property
