@@ -18,13 +18,13 @@ from collect import __version__
 from collect.clock import now_ns
 from collect.config import RigConfig
 from collect.devices import DeviceError, Frame
+from collect.files import write_json_atomic
 from collect.recorder.episode import (
     EpisodeInfo,
     Outcome,
     episode_stem,
     read_sidecar,
     sidecar_path,
-    write_json_atomic,
 )
 from collect.recorder.recorder import EpisodeResult, Recorder, RecorderSettings
 from collect.recorder.recover import RecoveryError, RecoveryReport, is_complete, recover

@@ -44,7 +44,7 @@ from dataset.align import (
     keep_spans,
     make_grid,
 )
-from dataset.episode import IMAGE_TOPICS, Episode, EpisodeError, decode_frames, read_episode
+from dataset.episode import IMAGE_TOPICS, Episode, EpisodeError, decode_ticks, read_episode
 
 GapPolicy = Literal["drop-episode", "drop-span"]
 INDEX_FILE = "vtam_episodes.jsonl"
@@ -324,17 +324,19 @@ def frames_of(
     from dataset import lerobot_writer as lw
 
     ticks = range(span.start, span.stop)
-    images = {
-        name: decode_frames(
-            prepared.source, IMAGE_TOPICS[name], prepared.positions[name][span.start : span.stop].tolist()
-        )
-        for name in IMAGE_TOPICS
-    }
+    images = decode_ticks(
+        prepared.source,
+        {
+            IMAGE_TOPICS[name]: prepared.positions[name][span.start : span.stop].tolist()
+            for name in IMAGE_TOPICS
+        },
+    )
     success = bool(prepared.outcome.get("success"))
     last = span.stop - 1
     for t in ticks:
         t0 = time.perf_counter()
-        frame: dict[str, Any] = {lw.image_key(name): next(images[name]) for name in images}
+        decoded = next(images)
+        frame: dict[str, Any] = {lw.image_key(name): decoded[topic] for name, topic in IMAGE_TOPICS.items()}
         if timings is not None:
             timings["decode"] = timings.get("decode", 0.0) + time.perf_counter() - t0
         frame[lw.STATE_KEY] = prepared.state[t]

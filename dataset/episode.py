@@ -120,40 +120,58 @@ class Episode:
 
 
 def decode_frames(path: Path, topic: str, positions: Sequence[int]) -> Iterator[np.ndarray]:
-    """Decode the images of `topic` at `positions` (their order in the file), yielding them in the order given.
+    """Decode the images of `topic` at `positions` (their order in the file), yielding them in that order."""
+    for frames in decode_ticks(path, {topic: positions}):
+        yield frames[topic]
 
-    Reads the topic once, front to back, holding only frames wanted later than their place in the file;
-    consecutive repeats (a slower stream on a faster grid) are decoded once.
+
+def decode_ticks(path: Path, positions: dict[str, Sequence[int]]) -> Iterator[dict[str, np.ndarray]]:
+    """Per tick, the decoded image of every topic at the given file positions (all topics equally long).
+
+    One front-to-back pass over all the topics together (the chunks are read once, not once per topic),
+    holding back only payloads wanted later than their place in the file; a frame wanted again soon after
+    (a slower stream on a faster grid takes some frames twice) is decoded once.
     """
-    wanted = [int(p) for p in positions]
-    if not wanted:
+    wanted = {topic: [int(p) for p in pos] for topic, pos in positions.items()}
+    ticks = {len(w) for w in wanted.values()}
+    if len(ticks) > 1:
+        raise ValueError("every topic needs one position per tick")
+    count = ticks.pop() if ticks else 0
+    if count == 0:
         return
-    needed = set(wanted)
-    pending: dict[int, bytes] = {}
+    needed = {topic: set(w) for topic, w in wanted.items()}
+    pending: dict[str, dict[int, bytes]] = {topic: {} for topic in wanted}
+    recent: dict[str, dict[int, np.ndarray]] = {topic: {} for topic in wanted}
+    seen = dict.fromkeys(wanted, -1)
     with path.open("rb") as f:
         reader = make_reader(f)
-        messages = (m for _, _, m in reader.iter_messages(topics=[topic], log_time_order=True))
-        pos = -1
-        last_key, last_frame = -1, None
-        for key in wanted:
-            if key == last_key and last_frame is not None:
-                yield last_frame
-                continue
-            while key not in pending:
+        messages = reader.iter_messages(topics=list(wanted), log_time_order=True)
+        for tick in range(count):
+            out: dict[str, np.ndarray] = {}
+            for topic, keys in wanted.items():
+                key = keys[tick]
+                if key in recent[topic]:
+                    out[topic] = recent[topic][key]
+                    continue
+                while key not in pending[topic]:
+                    try:
+                        _, channel, message = next(messages)
+                    except StopIteration:
+                        raise EpisodeError(f"{path}: {topic} ended before its frame {key}") from None
+                    other = channel.topic
+                    seen[other] += 1
+                    if seen[other] in needed[other]:
+                        pending[other][seen[other]] = message.data
                 try:
-                    message = next(messages)
-                except StopIteration:
-                    raise EpisodeError(f"{path}: {topic} ended before frame {key}") from None
-                pos += 1
-                if pos in needed:
-                    pending[pos] = message.data
-            data = pending.pop(key)
-            try:
-                frame = _decode_compressed(data)
-            except ValueError as e:
-                raise EpisodeError(f"{path}: {topic} frame {key} is damaged: {e}") from e
-            last_key, last_frame = key, frame
-            yield frame
+                    frame = _decode_compressed(pending[topic].pop(key))
+                except ValueError as e:
+                    raise EpisodeError(f"{path}: {topic} frame {key} is damaged: {e}") from e
+                cache = recent[topic]
+                cache[key] = frame
+                if len(cache) > 4:
+                    del cache[next(iter(cache))]
+                out[topic] = frame
+            yield out
 
 
 def _decode_compressed(payload: bytes) -> np.ndarray:

@@ -44,6 +44,8 @@ from typing import TYPE_CHECKING, Any, Literal, TextIO
 
 import numpy as np
 
+from collect.files import fsync_path
+
 if TYPE_CHECKING:
     from lerobot.configs import RGBEncoderConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -210,23 +212,6 @@ def _exchange(a: Path, b: Path) -> bool:
     if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP):
         return False
     raise OSError(err, f"renameat2({a}, {b}, RENAME_EXCHANGE): {os.strerror(err)}")
-
-
-def _fsync_dir(path: Path) -> None:
-    """Make a rename in `path` durable."""
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _fsync_file(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 @dataclass(frozen=True)
@@ -660,7 +645,7 @@ class DatasetWriter:
             # the previous version back.
             logger.warning("restoring %s from the interrupted commit's %s", self.root, olds[-1].name)
             os.rename(olds[-1], self.root)
-            _fsync_dir(parent)
+            fsync_path(parent)
             olds = olds[:-1]
         for old in olds:
             logger.warning("removing %s, a previous version left by an interrupted commit", old)
@@ -861,15 +846,15 @@ class DatasetWriter:
             for name in filenames:
                 path = Path(dirpath) / name
                 if path.relative_to(staging) not in self._linked:
-                    _fsync_file(path)
-            _fsync_dir(Path(dirpath))
+                    fsync_path(path)
+            fsync_path(Path(dirpath))
 
     def _publish(self, staging: Path) -> None:
         parent = self.root.parent
         if not self.root.exists():
             os.rename(staging, self.root)
             self.staging = None
-            _fsync_dir(parent)
+            fsync_path(parent)
             return
         if _exchange(staging, self.root):
             old = staging  # now names the previous version
@@ -884,7 +869,7 @@ class DatasetWriter:
         # Published. Nothing below may fail the commit; a leftover `old` is removed by the next writer.
         self.staging = None
         try:
-            _fsync_dir(parent)
+            fsync_path(parent)
             shutil.rmtree(old)
         except OSError as exc:
             logger.warning(

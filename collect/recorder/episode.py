@@ -25,7 +25,6 @@ import contextlib
 import json
 import os
 import re
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -116,24 +115,6 @@ def episode_stem(task: str, start_time_ns: int, index: int) -> str:
 
 def sidecar_path(mcap_path: Path) -> Path:
     return mcap_path.with_suffix(".json")
-
-
-def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
-    """Write-then-rename, so a reader (or a crash) never sees half a sidecar."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.fchmod(fd, 0o666 & ~umask)  # mkstemp creates 0600; a sidecar is as readable as its episode
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2, sort_keys=True)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
 
 
 def read_sidecar(mcap_path: Path) -> dict[str, Any] | None:

@@ -105,10 +105,10 @@ def decode_image(data: bytes) -> np.ndarray:
     """The (H, W, 3) uint8 RGB image of a CompressedImage's JPEG/PNG payload; ValueError if undecodable."""
     import cv2
 
-    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None:
+    rgb = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB)
+    if rgb is None:
         raise ValueError(f"cannot decode a {len(data)}-byte image payload (corrupt or not JPEG/PNG)")
-    return np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+    return np.asarray(rgb)
 
 
 def _timestamp(ns: int) -> timestamp_pb2.Timestamp:

@@ -27,6 +27,7 @@ import numpy as np
 
 from collect.clock import now_ns
 from collect.devices import ArmState, Frame, GripperState, Sample, StreamInfo, TeleopCommand
+from collect.files import write_json_atomic
 from collect.recorder import messages
 from collect.recorder.diagnostics import StreamAccumulator, SyncReport
 from collect.recorder.episode import (
@@ -39,7 +40,6 @@ from collect.recorder.episode import (
     reference_topic,
     sidecar_path,
     topic_for,
-    write_json_atomic,
 )
 from collect.recorder.recover import RecoveryError, seal
 

@@ -62,6 +62,8 @@ from mcap.records import (
 from mcap.stream_reader import get_chunk_data_stream
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
+from collect.files import fsync_path
+
 _PREFIX = struct.Struct("<BQ")  # every record starts with opcode (1 byte) and body length (8 bytes)
 _MESSAGE_FIXED_BYTES = 2 + 4 + 8 + 8  # channel id, sequence, log time, publish time
 _FOOTER_BODY_BYTES = 8 + 8 + 4
@@ -543,14 +545,6 @@ def _keep_aside(path: Path) -> tuple[Path, bool]:
     )
 
 
-def _fsync_dir(directory: Path) -> None:
-    fd = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def recover(path: str | os.PathLike[str]) -> RecoveryReport:
     """Repair an unfinished MCAP episode in place, keeping the damaged original next to it.
 
@@ -617,7 +611,7 @@ def recover(path: str | os.PathLike[str]) -> RecoveryReport:
             temporary.unlink(missing_ok=True)
     # Makes the renames durable; some filesystems cannot fsync a directory, and the data itself is synced.
     with contextlib.suppress(OSError):
-        _fsync_dir(path.parent)
+        fsync_path(path.parent)
     return RecoveryReport(
         path=path,
         original_kept_at=aside,

@@ -8,7 +8,7 @@ onto the host clock, arrive after a transport latency, and are occasionally drop
 from __future__ import annotations
 
 import threading
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 import cv2
 import numpy as np
@@ -118,99 +118,89 @@ class _SimDevice:
             raise DeviceError(f"{self.name} is not open; open the rig before reading it")
 
 
-class SimCamera(_SimDevice):
-    """A D455 colour stream rendered from the scene: `front` is fixed, `wrist` rides on the gripper."""
+class _SimSensor(_SimDevice):
+    """A simulated sensor delivering frames on its own schedule and clock (see `_SensorClock`)."""
 
-    def __init__(self, role: Role, config: SimCameraConfig, world: SimWorld, *, seed: int) -> None:
+    kind: Literal["image", "tactile"] = "image"
+
+    def __init__(
+        self, role: Role, config: SimCameraConfig | SimTactileConfig, world: SimWorld, *, seed: int
+    ) -> None:
         super().__init__(role, world)
         self.config = config
         self._seed = seed
+        self._clock: _SensorClock | None = None
+
+    def streams(self) -> list[StreamInfo]:
+        c = self.config
+        return [StreamInfo(self.role, self.kind, c.rate_hz, width=c.width, height=c.height)]
+
+    def open(self) -> None:
+        super().open()
+        c = self.config
+        self._clock = _SensorClock(
+            rate_hz=c.rate_hz,
+            latency_ms=c.latency_ms,
+            jitter_ms=c.jitter_ms,
+            drop_probability=c.drop_probability,
+            clock_offset_ms=c.clock_offset_ms,
+            rng=np.random.default_rng(self._seed),
+        )
+
+    def close(self) -> None:
+        if self._clock is not None:
+            self._clock.stop.set()
+        super().close()
+
+    def read(self, timeout_s: float = 1.0) -> Frame:
+        self._check_open()
+        assert self._clock is not None
+        capture, seq = self._clock.wait_capture()
+        rgb = self._render(self.world.snapshot())
+        return Frame(self._clock.deliver(capture, seq), rgb)
+
+    def _render(self, snapshot: WorldSnapshot) -> np.ndarray:
+        raise NotImplementedError
+
+
+class SimCamera(_SimSensor):
+    """A D455 colour stream rendered from the scene: `front` is fixed, `wrist` rides on the gripper."""
+
+    def __init__(self, role: Role, config: SimCameraConfig, world: SimWorld, *, seed: int) -> None:
+        super().__init__(role, config, world, seed=seed)
         from collect.sim.render import CameraModel, SceneRenderer
 
         # the front camera never moves: its static background is drawn once and reused
         self._renderer = SceneRenderer(
             CameraModel.d455_color(config.width, config.height), static_camera=role != "wrist"
         )
-        self._clock: _SensorClock | None = None
         self._noise = _SensorNoise(
             config.height, config.width, sigma=1.5, rng=np.random.default_rng(seed + 7)
         )
-
-    def streams(self) -> list[StreamInfo]:
-        c = self.config
-        return [StreamInfo(self.role, "image", c.rate_hz, width=c.width, height=c.height)]
-
-    def open(self) -> None:
-        super().open()
-        c = self.config
-        self._clock = _SensorClock(
-            rate_hz=c.rate_hz,
-            latency_ms=c.latency_ms,
-            jitter_ms=c.jitter_ms,
-            drop_probability=c.drop_probability,
-            clock_offset_ms=c.clock_offset_ms,
-            rng=np.random.default_rng(self._seed),
-        )
-
-    def close(self) -> None:
-        if self._clock is not None:
-            self._clock.stop.set()
-        super().close()
 
     def camera_pose(self, snapshot: WorldSnapshot) -> np.ndarray:
         from collect.sim.render import front_camera_pose, wrist_camera_pose
 
         return wrist_camera_pose(snapshot.tcp_pose) if self.role == "wrist" else front_camera_pose()
 
-    def read(self, timeout_s: float = 1.0) -> Frame:
-        self._check_open()
-        assert self._clock is not None
-        capture, seq = self._clock.wait_capture()
-        snapshot = self.world.snapshot()
-        rgb = self._noise(self._renderer.render(snapshot, self.camera_pose(snapshot)))
-        return Frame(self._clock.deliver(capture, seq), rgb)
+    def _render(self, snapshot: WorldSnapshot) -> np.ndarray:
+        return self._noise(self._renderer.render(snapshot, self.camera_pose(snapshot)))
 
 
-class SimTactile(_SimDevice):
+class SimTactile(_SimSensor):
     """A GelSight Mini at its native ~25 Hz; the gel is pressed while the gripper holds the chip."""
 
+    kind = "tactile"
+
     def __init__(self, role: Role, config: SimTactileConfig, world: SimWorld, *, seed: int) -> None:
-        super().__init__(role, world)
-        self.config = config
-        self._seed = seed
+        super().__init__(role, config, world, seed=seed)
         from collect.sim.tactile import GelSightRenderer
 
         self._renderer = GelSightRenderer(config.width, config.height, seed=seed)
         self._rng = np.random.default_rng(seed + 1)
-        self._clock: _SensorClock | None = None
 
-    def streams(self) -> list[StreamInfo]:
-        c = self.config
-        return [StreamInfo(self.role, "tactile", c.rate_hz, width=c.width, height=c.height)]
-
-    def open(self) -> None:
-        super().open()
-        c = self.config
-        self._clock = _SensorClock(
-            rate_hz=c.rate_hz,
-            latency_ms=c.latency_ms,
-            jitter_ms=c.jitter_ms,
-            drop_probability=c.drop_probability,
-            clock_offset_ms=c.clock_offset_ms,
-            rng=np.random.default_rng(self._seed),
-        )
-
-    def close(self) -> None:
-        if self._clock is not None:
-            self._clock.stop.set()
-        super().close()
-
-    def read(self, timeout_s: float = 1.0) -> Frame:
-        self._check_open()
-        assert self._clock is not None
-        capture, seq = self._clock.wait_capture()
-        rgb = self._renderer.render(self.world.snapshot().contact, self._rng)
-        return Frame(self._clock.deliver(capture, seq), rgb)
+    def _render(self, snapshot: WorldSnapshot) -> np.ndarray:
+        return self._renderer.render(snapshot.contact, self._rng)
 
 
 class SimArm(_SimDevice):
