@@ -332,25 +332,32 @@ def _quiet_encoders() -> None:
     os.environ.setdefault("SVT_LOG", "2")  # SVT-AV1 reads it when an encoder starts: 2 = warnings
 
 
-def _count_decoded_frames(path: Path, from_s: float, to_s: float, fps: int) -> int:
-    """Decode the frames of `path` whose timestamps fall in [from_s, to_s) (half a frame of tolerance)."""
+def _count_video_frames(path: Path, from_s: float, to_s: float, fps: int) -> int:
+    """Count the frames of `path` whose timestamps fall in [from_s, to_s) (half a frame of tolerance).
+
+    Counts the demuxed packets (one per frame) instead of decoding them: decoding three videos back after
+    every episode cost ~15% of a conversion, and a frame the streaming encoder dropped is a missing packet.
+    """
     import av
 
     half = 0.5 / fps
     count = 0
     with av.open(str(path)) as container:
         stream = container.streams.video[0]
-        stream.thread_type = "AUTO"
-        if from_s > half and stream.time_base is not None:
+        base = stream.time_base
+        if base is None:
+            raise VideoFrameCountError(f"{path}: the video stream has no time base")
+        if from_s > half:
             # Episodes are appended to shared files: seek to the keyframe before this one's first frame.
-            container.seek(int((from_s - half) / stream.time_base), stream=stream, backward=True)
-        for frame in container.decode(stream):
-            t = frame.time
-            if t is None or t < from_s - half:
-                continue
-            if t >= to_s - half:
-                break
-            count += 1
+            container.seek(int((from_s - half) / base), stream=stream, backward=True)
+        for packet in container.demux(stream):
+            if packet.pts is None:
+                continue  # the demuxer's final flush packet
+            t = float(packet.pts * base)
+            if from_s - half <= t < to_s - half:
+                count += 1
+            elif packet.dts is not None and float(packet.dts * base) >= to_s + 1.0:
+                break  # decode order runs ahead of presentation order by far less than a second
     return count
 
 
@@ -773,7 +780,7 @@ class DatasetWriter:
             )
             start = float(latest[f"videos/{key}/from_timestamp"][0])
             end = float(latest[f"videos/{key}/to_timestamp"][0])
-            decoded = _count_decoded_frames(path, start, end, self.fps)
+            decoded = _count_video_frames(path, start, end, self.fps)
             if decoded != rows:
                 raise VideoFrameCountError(
                     f"episode {index}: video {key} ({path.relative_to(staging)}, {start:.3f}-{end:.3f} s) "

@@ -287,13 +287,13 @@ def test_video_frame_count_mismatch_poisons_the_transaction(
     ep = open_dataset(existing).meta.episodes[1]
     video = existing / "videos" / image_key("tactile") / "chunk-000" / "file-000.mp4"
     key = f"videos/{image_key('tactile')}"
-    count = lerobot_writer._count_decoded_frames(
+    count = lerobot_writer._count_video_frames(
         video, ep[f"{key}/from_timestamp"], ep[f"{key}/to_timestamp"], FPS
     )
     assert count == 4
 
     before = digest(existing)
-    monkeypatch.setattr(lerobot_writer, "_count_decoded_frames", lambda *args: 2)
+    monkeypatch.setattr(lerobot_writer, "_count_video_frames", lambda *args: 2)
     with writer(existing) as w:
         with pytest.raises(VideoFrameCountError, match=r"decodes to 2 frames but the table has 3 rows"):
             w.add_episode(frames(3, seed=2), task="pick the cube")
