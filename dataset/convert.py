@@ -13,7 +13,8 @@ no place for, per dataset episode:
 
     episode_index, source (the MCAP path), sha256 (of the MCAP), task, instruction, operator, success, notes,
     tags, events, sync (the recorder's diagnostics: ok + problems), recovered, gaps, span (first/last tick
-    of the source episode kept), virtual_force (method + reference choice), converted_at, software_version
+    of the source episode kept), partial (a span cut off by a gap: its success is left unlabelled),
+    virtual_force (method + reference choice), converted_at, software_version
 
 A source whose sha256 is already listed is skipped, so converting an episode twice does not duplicate it.
 """
@@ -88,6 +89,7 @@ class Prepared:
     warnings: list[str]
     gaps: str
     spans: list[Span]
+    ticks: int  # length of the episode's whole grid
     positions: dict[str, np.ndarray]  # per image stream: the file position of the frame each tick takes
     state: np.ndarray  # (M, 16)
     action: np.ndarray  # (M, 7) or (M, 10)
@@ -254,6 +256,7 @@ def prepare(path: Path, options: ConvertOptions) -> Prepared:
         warnings=episode.warnings,
         gaps=report.describe(),
         spans=spans,
+        ticks=len(grid),
         positions={name: streams[name].position[safe[name]] for name in ("front", "wrist", "tactile")},
         state=state.astype(np.float32),
         action=action.astype(np.float32),
@@ -288,28 +291,35 @@ def _actions(
     return np.concatenate([joints, gripper[:, None]], axis=1)
 
 
-def _virtual_force(
-    episode: Episode, tactile_index: np.ndarray, method: str
-) -> tuple[np.ndarray, dict[str, Any]]:
-    """fx, fy, fz per tick from the tactile frame each tick takes (each distinct frame estimated once)."""
+def force_estimator(episode: Episode, method: str) -> tuple[Any, dict[str, Any]]:
+    """A virtual-force `Estimator` against the episode's no-contact reference, and a record of that choice.
+
+    The reference is the calibration frame the episode stores, else chosen among a bounded sample (at most
+    ~200) of its tactile frames. `vtam view` uses this too, so it plots exactly the force the dataset stores.
+    """
     from dataset import virtual_force
 
-    unique = np.unique(tactile_index)
     count = len(episode.streams["tactile"].capture_ns)
-    # the reference: a contact-free frame, chosen among a bounded sample of the episode's frames
     step = max(1, count // 200)
     candidates = list(range(0, count, step))
     sample = np.stack(list(episode.frames("tactile", candidates)))
     choice = virtual_force.choose_reference(sample, calibration=episode.tactile_reference)
-    estimator = virtual_force.Estimator(choice.frame, method=method)
-    per_frame = np.zeros((count, 3), dtype=np.float32)
-    for i, frame in zip(unique, episode.frames("tactile", unique.tolist()), strict=True):
-        per_frame[i] = estimator(frame)
     reference = choice.metadata()
     # the choice's indices count sampled frames: record them as the episode's tactile frame numbers
     reference["tactile_frames"] = [candidates[i] for i in choice.indices]
-    info: dict[str, Any] = {"method": method, "reference": reference}
-    return per_frame[tactile_index], info
+    return virtual_force.Estimator(choice.frame, method=method), reference
+
+
+def _virtual_force(
+    episode: Episode, tactile_index: np.ndarray, method: str
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """fx, fy, fz per tick from the tactile frame each tick takes (each distinct frame estimated once)."""
+    estimator, reference = force_estimator(episode, method)
+    unique = np.unique(tactile_index)
+    per_frame = np.zeros((len(episode.streams["tactile"].capture_ns), 3), dtype=np.float32)
+    for i, frame in zip(unique, episode.frames("tactile", unique.tolist()), strict=True):
+        per_frame[i] = estimator(frame)
+    return per_frame[tactile_index], {"method": method, "reference": reference}
 
 
 # ---- writing ----------------------------------------------------------------------------------------------
@@ -331,7 +341,7 @@ def frames_of(
             for name in IMAGE_TOPICS
         },
     )
-    success = bool(prepared.outcome.get("success"))
+    success = bool(span_success(prepared, span))
     last = span.stop - 1
     for t in ticks:
         t0 = time.perf_counter()
@@ -435,6 +445,12 @@ def _shapes(prepared: Prepared) -> dict[str, tuple[int, int]]:
     return out
 
 
+def span_success(prepared: Prepared, span: Span) -> bool | None:
+    """The episode's label applies to the span that reaches its end; an earlier span (cut off by a gap)
+    did not finish the task, so it is left unlabelled."""
+    return prepared.outcome.get("success") if span.stop == prepared.ticks else None
+
+
 def _record(prepared: Prepared, index: int, span: Span, version: str) -> dict[str, Any]:
     info, outcome, sync = prepared.info, prepared.outcome, prepared.sync or {}
     return {
@@ -444,7 +460,8 @@ def _record(prepared: Prepared, index: int, span: Span, version: str) -> dict[st
         "task": prepared.task,
         "instruction": info.get("instruction", ""),
         "operator": info.get("operator", ""),
-        "success": outcome.get("success"),
+        "success": span_success(prepared, span),
+        "partial": span != Span(0, prepared.ticks),
         "notes": outcome.get("notes", ""),
         "tags": list(outcome.get("tags", [])),
         "events": list(outcome.get("events", [])),

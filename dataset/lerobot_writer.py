@@ -198,7 +198,7 @@ _RENAME_EXCHANGE = 2
 _AT_FDCWD = -100
 
 
-def _exchange(a: Path, b: Path) -> bool:
+def exchange_paths(a: Path, b: Path) -> bool:
     """Atomically swap two directory entries (Linux renameat2). False where the system cannot."""
     try:
         libc = ctypes.CDLL(None, use_errno=True)
@@ -215,7 +215,7 @@ def _exchange(a: Path, b: Path) -> bool:
 
 
 @dataclass(frozen=True)
-class _Linked:
+class LinkedFile:
     """Identity of a hard-linked original, to prove at commit that nobody wrote into it."""
 
     ino: int
@@ -281,13 +281,13 @@ def _files_written_on_resume(root: Path, info: Mapping[str, Any]) -> set[Path]:
     return written
 
 
-def _stage_tree(src: Path, dst: Path, written_next: set[Path]) -> tuple[set[Path], dict[Path, _Linked]]:
+def stage_tree(src: Path, dst: Path, written_next: set[Path]) -> tuple[set[Path], dict[Path, LinkedFile]]:
     """Recreate `src` under `dst`: hard links for append-only trees, real copies for everything else.
 
     Returns every staged relative path, and the identities of the hard-linked ones.
     """
     staged: set[Path] = set()
-    linked: dict[Path, _Linked] = {}
+    linked: dict[Path, LinkedFile] = {}
     link_failed = False
     for dirpath, dirnames, filenames in os.walk(src):
         here = Path(dirpath)
@@ -314,13 +314,13 @@ def _stage_tree(src: Path, dst: Path, written_next: set[Path]) -> tuple[set[Path
                     link_failed = True
                 else:
                     st = target.stat()
-                    linked[rel] = _Linked(st.st_ino, st.st_size, st.st_mtime_ns)
+                    linked[rel] = LinkedFile(st.st_ino, st.st_size, st.st_mtime_ns)
                     continue
             shutil.copy2(source, target, follow_symlinks=False)
     return staged, linked
 
 
-def _quiet_encoders() -> None:
+def quiet_encoders() -> None:
     """Keep libx264's per-file summaries and SVT-AV1's banners off stderr (one per episode and camera).
 
     lerobot's encoder threads reinstall FFmpeg's default log callback when they finish, which prints at the
@@ -475,7 +475,7 @@ class DatasetWriter:
         self._lock_file: TextIO | None = None
         self._ds: LeRobotDataset | None = None
         self._staged: set[Path] = set()  # files of the previous version, as staged
-        self._linked: dict[Path, _Linked] = {}
+        self._linked: dict[Path, LinkedFile] = {}
         self._lengths: dict[int, int] = {}
         self._first_new_episode = 0
         self._frames_before = 0
@@ -510,7 +510,7 @@ class DatasetWriter:
         if self._state != "new":
             raise TransactionError("a DatasetWriter can be opened only once")
         self.root.parent.mkdir(parents=True, exist_ok=True)
-        _quiet_encoders()
+        quiet_encoders()
         self._acquire_lock()
         try:
             self._recover()
@@ -685,7 +685,7 @@ class DatasetWriter:
             )
             self.staging = staging
             staging.mkdir()
-            self._staged, self._linked = _stage_tree(
+            self._staged, self._linked = stage_tree(
                 self.root, staging, _files_written_on_resume(self.root, info)
             )
             self._ds = LeRobotDataset.resume(
@@ -863,7 +863,7 @@ class DatasetWriter:
             self.staging = None
             fsync_path(parent)
             return
-        if _exchange(staging, self.root):
+        if exchange_paths(staging, self.root):
             old = staging  # now names the previous version
         else:
             old = parent / f"{self._old_prefix}{os.getpid()}-{secrets.token_hex(4)}"

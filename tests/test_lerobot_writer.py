@@ -392,7 +392,7 @@ def test_an_interrupted_swap_is_rolled_back(existing: Path) -> None:
 
 
 def test_swap_without_rename_exchange(existing: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(lerobot_writer, "_exchange", lambda a, b: False)
+    monkeypatch.setattr(lerobot_writer, "exchange_paths", lambda a, b: False)
     with writer(existing) as w:
         w.add_episode(frames(2, seed=2), task="pick the cube")
         w.commit()

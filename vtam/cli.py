@@ -14,6 +14,8 @@ from typing import Annotated, Literal
 
 import tyro
 
+from vtam.episodes import Episodes
+
 
 @dataclass
 class Record:
@@ -162,11 +164,57 @@ def _progress(name: str, done: int, total: int) -> None:
     print(f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total} {name[:40]:<40}", end=end, flush=True)
 
 
+@dataclass
+class View:
+    """Export one episode to a Rerun recording (.rrd) and say how to open it.
+
+    The camera and tactile images (a shear arrow on the tactile one), the virtual force, state and action
+    plotted with their names, on one timeline of capture time. TARGET is an episode file (.mcap) or a LeRobot
+    dataset folder (choose the episode with --episode). Open the result with `rerun FILE.rrd`, or pass --serve.
+    """
+
+    target: tyro.conf.Positional[Path]
+    """An episode file (.mcap) or a dataset folder (one with meta/info.json)."""
+    episode: int | None = None
+    """With a dataset folder: which episode to show (0-based)."""
+    out: Path | None = None
+    """The .rrd to write, or a folder for it (default: <episode>.rrd or <dataset>_episode_<n>.rrd, here)."""
+    serve: bool = False
+    """Then host the recording in a web viewer on 127.0.0.1 until Ctrl-C."""
+    port: int = 9876
+    """With --serve: the viewer's gRPC port (the page itself is on --web-port)."""
+    web_port: int = 9090
+    """With --serve: the HTTP port of the web viewer page."""
+    force_method: str | None = None
+    """MCAP episodes: the virtual-force estimator (paper, dis, markers; default: the benchmark's winner)."""
+
+    def run(self) -> int:
+        from dataset.view import view
+
+        try:
+            view(
+                self.target,
+                episode=self.episode,
+                out=self.out,
+                serve=self.serve,
+                port=self.port,
+                web_port=self.web_port,
+                force_method=self.force_method,
+            )
+        except (ValueError, RuntimeError, OSError) as e:  # EpisodeError is a ValueError
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        return 0
+
+
 Command = (
-    Annotated[Record, tyro.conf.subcommand("record")] | Annotated[Convert, tyro.conf.subcommand("convert")]
+    Annotated[Record, tyro.conf.subcommand("record")]
+    | Annotated[Convert, tyro.conf.subcommand("convert")]
+    | Annotated[Episodes, tyro.conf.subcommand("episodes")]
+    | Annotated[View, tyro.conf.subcommand("view")]
 )
 
 
 def main(argv: list[str] | None = None) -> None:
-    command: Record | Convert = tyro.cli(Command, args=argv, prog="vtam")
+    command: Record | Convert | Episodes | View = tyro.cli(Command, args=argv, prog="vtam")
     sys.exit(command.run())
