@@ -54,13 +54,13 @@ class Replay:
         gel = GelSightRenderer()
         rng = np.random.default_rng(0)
         self.images: dict[str, list[np.ndarray]] = {"front": [], "wrist": [], "tactile": []}
-        self.arm: list[tuple[np.ndarray, np.ndarray]] = []
+        self.arm: list[tuple[np.ndarray, np.ndarray, tuple[np.ndarray, ...]]] = []
         self.commands: list[TeleopCommand] = []
         for snap, command in simulate(frames / 30.0, seed=1):
             self.images["front"].append(front.render(snap, front_camera_pose()))
             self.images["wrist"].append(wrist.render(snap, wrist_camera_pose(snap.tcp_pose)))
             self.images["tactile"].append(gel.render(snap.contact, rng))
-            self.arm.append((snap.joints, snap.tcp_pose))
+            self.arm.append((snap.joints, snap.tcp_pose, snap.link_poses))
             self.commands.append(command)
 
     def sample(self, stream: StreamInfo, k: int) -> Sample:
@@ -69,9 +69,9 @@ class Replay:
         i = k % len(self.arm)
         if stream.kind in ("image", "tactile"):
             return Frame(stamp, self.images[stream.name][i])
-        joints, pose = self.arm[i]
+        joints, pose, links = self.arm[i]
         if stream.kind == "arm":
-            return ArmState(stamp, joints, np.zeros(6), pose[:3, 3], pose[:3, :3])
+            return ArmState(stamp, joints, np.zeros(6), pose[:3, 3], pose[:3, :3], link_poses=links)
         if stream.kind == "gripper":
             return GripperState(stamp, 850.0, 850.0)
         c = self.commands[i]
@@ -126,7 +126,7 @@ def main(args: Args) -> None:
             "\n1. ingest capacity (0 recorder drops, queues drained within 0.5 s, feeders on time for 99% of ticks)"
         )
         print(
-            f"{'multiple':>8} {'tick Hz':>8} {'samples/s':>10} {'rec drops':>10} "
+            f"{'multiple':>8} {'tick Hz':>8} {'msgs/s':>10} {'rec drops':>10} "
             f"{'feeder missed':>14} {'drain s':>8}  ok"
         )
         best = 0.0

@@ -26,6 +26,8 @@ import hashlib
 import json
 import multiprocessing
 import os
+import queue
+import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
@@ -63,6 +65,8 @@ class ConvertOptions:
     min_span_s: float = 2.0  # with drop-span, shorter spans between gaps are dropped too
     force_method: str | None = None  # virtual-force estimator (None: dataset.virtual_force.DEFAULT_METHOD)
     codec: str = "h264"  # a CPU video encoder (never 'auto')
+    preset: str | int | None = None  # encoder speed preset (None: the codec's default, see lerobot_writer)
+    crf: int | None = None  # encoder quality (None: the codec's default)
     workers: int | None = None  # processes preparing episodes (None: one per core, at least one)
     tolerance_ms: float | None = None  # override every stream's alignment tolerance (None: from its rate)
 
@@ -325,6 +329,47 @@ def _virtual_force(
 # ---- writing ----------------------------------------------------------------------------------------------
 
 
+def _prefetch(items: Iterator[Any], *, depth: int) -> Iterator[Any]:
+    """Iterate `items` in a background thread, at most `depth` ahead; its exceptions re-raise here."""
+    done = object()
+    buffer: queue.Queue[Any] = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def run() -> None:
+        try:
+            for item in items:
+                while not stop.is_set():
+                    try:
+                        buffer.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            buffer.put(done)
+        except BaseException as e:  # handed to the consumer, which raises it
+            buffer.put(_Raised(e))
+
+    thread = threading.Thread(target=run, name="decode-prefetch", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item = buffer.get()
+            if item is done:
+                return
+            if isinstance(item, _Raised):
+                raise item.error
+            yield item
+    finally:
+        stop.set()
+        thread.join(timeout=5.0)
+
+
+@dataclass
+class _Raised:
+    error: BaseException
+
+
 def frames_of(
     prepared: Prepared, span: Span, timings: dict[str, float] | None = None
 ) -> Iterator[dict[str, Any]]:
@@ -334,13 +379,10 @@ def frames_of(
     from dataset import lerobot_writer as lw
 
     ticks = range(span.start, span.stop)
-    images = decode_ticks(
-        prepared.source,
-        {
-            IMAGE_TOPICS[name]: prepared.positions[name][span.start : span.stop].tolist()
-            for name in IMAGE_TOPICS
-        },
-    )
+    # decode in a thread of its own, a few ticks ahead: cv2 releases the GIL while it decodes, so the JPEGs
+    # are unpacked on the other core while lerobot's writer works on the previous frames
+    wanted = {IMAGE_TOPICS[n]: prepared.positions[n][span.start : span.stop].tolist() for n in IMAGE_TOPICS}
+    images = _prefetch(decode_ticks(prepared.source, wanted), depth=8)
     success = bool(span_success(prepared, span))
     last = span.stop - 1
     for t in ticks:
@@ -411,7 +453,16 @@ def convert(
             timings["virtual_force"] += prepared.force_info["seconds"]
             if writer is None:
                 spec = features(**_shapes(prepared), action_space=options.action_space)
-                writer = stack.enter_context(DatasetWriter(root, spec, fps=options.fps, codec=options.codec))
+                writer = stack.enter_context(
+                    DatasetWriter(
+                        root,
+                        spec,
+                        fps=options.fps,
+                        codec=options.codec,
+                        preset=options.preset,
+                        crf=options.crf,
+                    )
+                )
             notes = [f"recovered: {prepared.recovered}" if prepared.recovered else "", *prepared.warnings]
             outcome = EpisodeOutcome(source, "converted", "; ".join(filter(None, notes)))
             t_write = time.perf_counter()

@@ -140,8 +140,12 @@ def features(
 # decodes about 2x faster (~630 vs ~300 frames/s with dav1d), which training pays on every sample. Through the
 # whole writer (2 x 640x480 + 320x240 per frame, stats and verification included) it is ~30-40 vs ~25 frames/s.
 # g=2 (a keyframe every other frame) keeps random access cheap for training, as lerobot's defaults do.
+# The h264 preset is "ultrafast": `vtam convert` of 3 x 10 s sim episodes on the 2-core machine (quiet) took
+# 19.8 s with veryfast (1.50x real time, 20.3 MiB of video), 18.2 s with superfast (1.64x, 33.9 MiB) and 14.8 s
+# with ultrafast (2.01x, 32.8 MiB): at the same crf the quality target is the same, the files ~1.6x larger.
+# Machines with cores to spare can pass `--preset veryfast`.
 CODEC_DEFAULTS: dict[str, dict[str, Any]] = {
-    "h264": {"crf": 23, "preset": "veryfast"},  # libx264
+    "h264": {"crf": 23, "preset": "ultrafast"},  # libx264
     "libsvtav1": {"crf": 30, "preset": 10},  # lerobot's default codec; SVT-AV1 3.0 maps presets 11-13 to 10
     "hevc": {"crf": 28, "preset": "veryfast"},  # libx265
 }

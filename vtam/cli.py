@@ -123,6 +123,10 @@ class Convert:
     """Virtual-force estimator: paper (Farneback), dis, or markers (default: the benchmark's winner)."""
     codec: str = "h264"
     """Video codec, a CPU encoder: h264 (libx264), libsvtav1, hevc, libaom-av1. Never 'auto'."""
+    preset: str | None = None
+    """Encoder speed preset (h264 default: ultrafast, 2x real time on 2 cores; veryfast is ~1.6x smaller)."""
+    crf: int | None = None
+    """Encoder quality, lower is better (default: the codec's, h264 23)."""
     fps: int = 30
     """Frame rate of the dataset grid."""
     workers: int | None = None
@@ -144,6 +148,8 @@ class Convert:
                 min_span_s=self.min_span_s,
                 force_method=self.force_method,
                 codec=self.codec,
+                preset=int(self.preset) if self.preset is not None and self.preset.isdigit() else self.preset,
+                crf=self.crf,
                 workers=self.workers,
             )
             report = convert(sources, self.dataset, options, progress=_progress)
