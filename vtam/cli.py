@@ -213,14 +213,71 @@ class View:
         return 0
 
 
+@dataclass
+class Train:
+    """Train VTAM on a dataset from `vtam convert`: stage 1 (video backbone) or stage 2 (action expert).
+
+    `vtam train --preset tiny --dataset PATH --stage 1 --steps N --out DIR`, then
+    `vtam train --preset tiny --dataset PATH --stage 2 --init DIR --steps N --out DIR2`. Presets: tiny, small,
+    paper, vision-only, late-fusion, no-force-reg; any field can be overridden (`vtam train --preset tiny
+    --help` lists them all with the preset's values).
+    """
+
+    preset: str = "paper"
+    """The named configuration to start from."""
+
+
+def train_main(args: list[str]) -> int:
+    """`vtam train`: the preset named by --preset supplies the defaults every other option overrides."""
+    from train.config import PRESETS, ConfigError, preset, stage_defaults
+
+    name = "paper"
+    rest: list[str] = []
+    it = iter(args)
+    for arg in it:
+        if arg == "--preset":
+            name = next(it, "")
+        elif arg.startswith("--preset="):
+            name = arg.split("=", 1)[1]
+        else:
+            rest.append(arg)
+    if name not in PRESETS:
+        print(f"error: unknown preset {name!r}; choose one of {', '.join(PRESETS)}", file=sys.stderr)
+        return 2
+    from train.config import TrainConfig
+
+    try:
+        config = tyro.cli(TrainConfig, default=preset(name), args=rest, prog=f"vtam train --preset {name}")
+        config = stage_defaults(config)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    from train.loop import train
+
+    try:
+        last = train(config)
+    except (ValueError, FileNotFoundError, FloatingPointError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: a checkpoint was saved; continue with --resume", file=sys.stderr)
+        return 130
+    print(f"done: {last}")
+    return 0
+
+
 Command = (
     Annotated[Record, tyro.conf.subcommand("record")]
     | Annotated[Convert, tyro.conf.subcommand("convert")]
     | Annotated[Episodes, tyro.conf.subcommand("episodes")]
     | Annotated[View, tyro.conf.subcommand("view")]
+    | Annotated[Train, tyro.conf.subcommand("train")]
 )
 
 
 def main(argv: list[str] | None = None) -> None:
-    command: Record | Convert | Episodes | View = tyro.cli(Command, args=argv, prog="vtam")
+    args = sys.argv[1:] if argv is None else argv
+    if args[:1] == ["train"]:
+        sys.exit(train_main(args[1:]))
+    command: Record | Convert | Episodes | View = tyro.cli(Command, args=args, prog="vtam")  # type: ignore[assignment]
     sys.exit(command.run())

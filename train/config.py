@@ -1,0 +1,259 @@
+"""Trainer configuration: one frozen dataclass tree, named presets, overridable from the command line (tyro).
+
+The two stages of the paper are one config that differs in `stage`: stage 1 trains the multi-view video
+backbone (flow matching on VAE latents of future frames), stage 2 freezes it and trains the action expert
+(flow matching on [action; virtual force; state] chunks). Presets:
+
+    tiny          a few layers at 64x64: runs on a CPU in seconds (tests)
+    small         one GPU
+    paper         28 layers, 32 heads x 64 = 2048 hidden, 192x256, 9-frame chunks, 54-step actions (appendix A)
+    vision-only   the paper's ablation: no tactile view
+    late-fusion   tactile only at the action head (not a backbone view)
+    no-force-reg  no virtual-force term in the stage-II loss
+
+Every check that can fail runs in `__post_init__`, before any compute, and says how to fix it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+VIEWS = ("front", "wrist", "tactile")
+ACTION_DIM, FORCE_DIM, STATE_DIM = 7, 3, 16
+
+
+class ConfigError(ValueError):
+    """An impossible training configuration; the message names the field and the fix."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    layers: int = 28  # transformer blocks of the backbone; the action expert has as many
+    heads: int = 32  # attention heads of the backbone
+    head_dim: int = 64  # hidden size = heads * head_dim
+    cross_attention_dim: int = 2048  # width of the caption tokens after projection
+    caption_channels: int = 4096  # width of the precomputed caption embeddings (T5-XXL)
+    caption_tokens: int = 128  # caption length
+    latent_channels: int = 128  # VAE latent channels
+    cross_view_every: int = (
+        3  # blocks 0, k, 2k, ... attend across the concatenated views; the rest within one
+    )
+    max_views: int = 3  # size of the learned view embedding table
+    expert_width: int = 512  # action expert hidden size
+    expert_heads: int = 16
+    vae: Literal["ltx", "tiny"] = (
+        "ltx"  # "ltx": LTX-Video's VAE (32x spatial, 8x temporal); "tiny": for tests
+    )
+    activation_checkpointing: bool = False  # recompute activations in the backward pass (large presets)
+
+    @property
+    def hidden(self) -> int:
+        return self.heads * self.head_dim
+
+    @property
+    def spatial_compression(self) -> int:
+        return 32 if self.vae == "ltx" else 8
+
+    @property
+    def temporal_compression(self) -> int:
+        return 8 if self.vae == "ltx" else 4
+
+    def __post_init__(self) -> None:
+        for name in ("layers", "heads", "head_dim", "expert_width", "expert_heads", "cross_view_every"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"model.{name} must be >= 1")
+        if self.expert_width % self.expert_heads:
+            raise ConfigError(
+                f"model.expert_width ({self.expert_width}) must be divisible by model.expert_heads "
+                f"({self.expert_heads})"
+            )
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    height: int = 192  # every view is resized to this; a multiple of the VAE's spatial compression
+    width: int = 256
+    views: tuple[str, ...] = VIEWS  # backbone views, in order
+    tactile_at_action_head: bool = False  # late fusion: the tactile stream conditions only the action expert
+    memory_frames: int = 4  # past frames, each encoded as its own 1-frame clip (conditioning, no loss)
+    memory_stride: int = 8  # frames between memory frames (at 30 Hz)
+    future_frames: int = 9  # the predicted chunk: 8k + 1 frames for the causal VAE
+    frame_stride: int = 1  # frames between consecutive future frames
+    action_horizon: int = 54  # actions per chunk (at 30 Hz)
+    use_force: bool = True  # the virtual force is part of the stage-II target
+    latent_cache: bool = True  # encode every view once per dataset + preset and reuse the latents
+    workers: int = 2  # dataloader processes
+
+    def __post_init__(self) -> None:
+        unknown = [v for v in self.views if v not in VIEWS]
+        if unknown or not self.views:
+            raise ConfigError(f"data.views must be a non-empty subset of {VIEWS}, got {self.views}")
+        if len(set(self.views)) != len(self.views):
+            raise ConfigError(f"data.views has a repeated view: {self.views}")
+        if self.tactile_at_action_head and "tactile" in self.views:
+            raise ConfigError(
+                "late fusion keeps tactile out of the backbone: remove 'tactile' from data.views"
+            )
+        for name in ("memory_frames", "memory_stride", "frame_stride", "action_horizon"):
+            if getattr(self, name) < 0 or (name != "memory_frames" and getattr(self, name) < 1):
+                raise ConfigError(f"data.{name} must be positive")
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    lr: float = 3e-4  # stage I: 3e-4; stage II: 5e-5 (appendix A)
+    betas: tuple[float, float] = (0.9, 0.95)
+    weight_decay: float = 1e-5
+    warmup_steps: int = 1000  # linear warm-up, then constant
+    grad_clip: float = 1.0
+    batch_size: int = 16  # per device
+
+    def __post_init__(self) -> None:
+        if self.lr <= 0 or self.batch_size < 1 or self.warmup_steps < 0 or self.grad_clip <= 0:
+            raise ConfigError("optim: lr and grad_clip must be > 0, batch_size >= 1, warmup_steps >= 0")
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    state_weight: float = 1.0  # lambda_1 in L = L_action + l1 L_state + l2 L_force
+    force_weight: float = 1.0  # lambda_2; 0 is the no-force-reg ablation
+    caption_dropout: float = 0.06  # probability of training a sample without its caption
+    first_frame_noise: float = 0.1  # noise injected into the conditioning (memory) latents in stage I
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """`vtam train`: one of the presets, with any field overridden from the command line."""
+
+    preset: str = "paper"  # the preset these values came from (recorded in every checkpoint)
+    stage: Literal[1, 2] = 1
+    dataset: Path | None = None  # a LeRobot dataset made by `vtam convert`
+    out: Path = Path("runs/vtam")  # checkpoints, metrics.jsonl
+    init: Path | None = (
+        None  # stage 2: the stage-1 checkpoint; stage 1: optionally a GE-base style checkpoint
+    )
+    vae_path: Path | None = None  # a local diffusers folder with LTX-Video's VAE (no hub downloads)
+    resume: bool = False  # continue from the latest checkpoint in `out`
+    steps: int = 50_000
+    seed: int = 0
+    mixed_precision: Literal["no", "bf16"] = "bf16"  # bf16 on GPU; CPU runs in fp32
+    checkpoint_every: int = 1000
+    log_every: int = 10
+    deepspeed: Path | None = None  # a DeepSpeed config (ZeRO-2 is shipped as train/deepspeed_zero2.json)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+
+    def __post_init__(self) -> None:
+        c = self.model.spatial_compression
+        if self.data.height % c or self.data.width % c:
+            raise ConfigError(
+                f"data.height x data.width = {self.data.height}x{self.data.width}: the VAE compresses 1/{c} "
+                f"spatially, so both must be multiples of {c}"
+            )
+        t = self.model.temporal_compression
+        if self.data.future_frames < 1 or (self.data.future_frames - 1) % t:
+            raise ConfigError(
+                f"data.future_frames = {self.data.future_frames}: the causal video VAE takes {t}k + 1 frames "
+                f"(1, {t + 1}, {2 * t + 1}, ...)"
+            )
+        if len(self.data.views) > self.model.max_views:
+            raise ConfigError(f"{len(self.data.views)} views but model.max_views = {self.model.max_views}")
+        if self.stage == 2 and self.init is None:
+            raise ConfigError("stage 2 trains on a stage-1 backbone: pass --init RUN_DIR/checkpoints/step_N")
+        if self.resume and self.init is not None:
+            raise ConfigError("cannot --resume and --init at once: resume continues a run, init starts one")
+        if self.steps < 1:
+            raise ConfigError("steps must be >= 1")
+
+    @property
+    def needs_tactile(self) -> bool:
+        return "tactile" in self.data.views or self.data.tactile_at_action_head
+
+
+def _tiny() -> TrainConfig:
+    return TrainConfig(
+        preset="tiny",
+        steps=20,
+        mixed_precision="no",
+        checkpoint_every=10,
+        log_every=1,
+        model=ModelConfig(
+            layers=2,
+            heads=2,
+            head_dim=16,
+            cross_attention_dim=32,
+            caption_channels=16,
+            caption_tokens=4,
+            latent_channels=8,
+            cross_view_every=2,
+            expert_width=32,
+            expert_heads=2,
+            vae="tiny",
+        ),
+        data=DataConfig(
+            height=64,
+            width=64,
+            memory_frames=2,
+            memory_stride=4,
+            future_frames=5,
+            action_horizon=8,
+            workers=0,
+        ),
+        optim=OptimConfig(lr=1e-3, warmup_steps=2, batch_size=2),
+    )
+
+
+def _small() -> TrainConfig:
+    return TrainConfig(
+        preset="small",
+        steps=5000,
+        model=ModelConfig(
+            layers=8, heads=8, head_dim=64, cross_attention_dim=512, expert_width=256, expert_heads=8
+        ),
+        data=DataConfig(height=128, width=160),
+        optim=OptimConfig(batch_size=8, warmup_steps=200),
+    )
+
+
+def _paper() -> TrainConfig:
+    return TrainConfig(preset="paper", model=ModelConfig(activation_checkpointing=True))
+
+
+def _ablation(name: str, base: TrainConfig, **data_or_loss: object) -> TrainConfig:
+    data = {k: v for k, v in data_or_loss.items() if k in {f.name for f in dataclasses.fields(DataConfig)}}
+    loss = {k: v for k, v in data_or_loss.items() if k in {f.name for f in dataclasses.fields(LossConfig)}}
+    return dataclasses.replace(
+        base,
+        preset=name,
+        data=dataclasses.replace(base.data, **data),  # type: ignore[arg-type]
+        loss=dataclasses.replace(base.loss, **loss),  # type: ignore[arg-type]
+    )
+
+
+PRESETS: dict[str, TrainConfig] = {
+    "tiny": _tiny(),
+    "small": _small(),
+    "paper": _paper(),
+    "vision-only": _ablation("vision-only", _paper(), views=("front", "wrist")),
+    "late-fusion": _ablation("late-fusion", _paper(), views=("front", "wrist"), tactile_at_action_head=True),
+    "no-force-reg": _ablation("no-force-reg", _paper(), force_weight=0.0),
+}
+
+
+def preset(name: str) -> TrainConfig:
+    """A named preset; an unknown name lists the known ones."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    return PRESETS[name]
+
+
+def stage_defaults(config: TrainConfig) -> TrainConfig:
+    """Stage II's optimiser settings from the appendix where the preset left stage I's (lr 5e-5, 20k steps)."""
+    if config.stage == 2 and config.preset != "tiny" and config.optim.lr == OptimConfig().lr:
+        return dataclasses.replace(config, optim=dataclasses.replace(config.optim, lr=5e-5))
+    return config

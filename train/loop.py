@@ -1,0 +1,347 @@
+"""The training loop for both stages, on HF accelerate (CPU, one GPU, DDP, DeepSpeed ZeRO-2).
+
+    vtam train --preset tiny --dataset DATA --stage 1 --steps 20 --out runs/s1
+    vtam train --preset tiny --dataset DATA --stage 2 --init runs/s1/checkpoints/latest --steps 20 --out runs/s2
+
+Stage 1 trains the multi-view video backbone; stage 2 loads it, freezes it and trains the action expert: the
+two stages differ only in what they load, what they freeze and which loss they call.
+
+A run folder holds `metrics.jsonl` (one JSON object per logged step: step, loss and each loss term, lr,
+step time, samples/s) and `checkpoints/step_NNNNNN/` with
+
+    model.safetensors   the model's weights
+    config.json         the full TrainConfig, the dataset's normalisation statistics, stage and step
+    state.pt            a plain dict of tensors and numbers (optimizer, LR schedule, RNG states, step),
+                        loaded with `torch.load(weights_only=True)`: nothing in a checkpoint is code
+
+`checkpoints/latest` names the newest one. `--resume` continues from it exactly: same weights, optimizer
+moments, LR, data order and random state, so the next step matches an uninterrupted run. Ctrl-C saves a
+checkpoint and stops cleanly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import random
+import shutil
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from train.config import TrainConfig
+
+CHECKPOINTS = "checkpoints"
+LATEST = "latest"
+
+
+def config_to_dict(config: TrainConfig) -> dict[str, Any]:
+    def plain(value: Any) -> Any:
+        if isinstance(value, Path):
+            return str(value)
+        if isinstance(value, tuple):
+            return [plain(v) for v in value]
+        if isinstance(value, dict):
+            return {k: plain(v) for k, v in value.items()}
+        return value
+
+    return plain(dataclasses.asdict(config))
+
+
+def config_from_dict(data: dict[str, Any], *, source: Path | None = None) -> TrainConfig:
+    """The TrainConfig a checkpoint was trained with. A stage-2 config without its recorded init is given
+    `source` (the checkpoint it was read from) so that it validates."""
+    from train.config import DataConfig, LossConfig, ModelConfig, OptimConfig
+
+    def build(cls: Any, values: dict[str, Any]) -> Any:
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        kwargs = {}
+        for name, value in values.items():
+            if name not in fields:
+                continue  # a field a later version removed: ignore rather than refuse an old checkpoint
+            default = (
+                getattr(cls(), name) if name not in ("dataset", "init", "vae_path", "deepspeed") else None
+            )
+            if isinstance(default, tuple) and isinstance(value, list):
+                value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+            if name in ("dataset", "init", "vae_path", "deepspeed", "out") and value is not None:
+                value = Path(value)
+            kwargs[name] = value
+        return cls(**kwargs)
+
+    sub = {"model": ModelConfig, "data": DataConfig, "optim": OptimConfig, "loss": LossConfig}
+    top = {k: v for k, v in data.items() if k not in sub}
+    parts = {k: build(cls, data.get(k, {})) for k, cls in sub.items()}
+    if top.get("stage") == 2 and not top.get("init"):
+        top["init"] = str(source) if source is not None else "."
+    top["resume"] = False  # a read config describes a run; it does not resume one
+    return build(TrainConfig, top | parts)
+
+
+# ---- checkpoints ------------------------------------------------------------------------------------------
+
+
+def save_checkpoint(
+    run: Path,
+    step: int,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    scheduler: Any,
+    config: TrainConfig,
+    normalizer: dict[str, Any],
+    *,
+    keep: int = 3,
+) -> Path:
+    """Write checkpoints/step_NNNNNN atomically (a temp folder renamed into place) and point `latest` at it."""
+    root = run / CHECKPOINTS
+    root.mkdir(parents=True, exist_ok=True)
+    final = root / f"step_{step:06d}"
+    tmp = root / f".tmp_step_{step:06d}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    save_file(state, str(tmp / "model.safetensors"))
+    description = {
+        "config": config_to_dict(config),
+        "normalizer": normalizer,
+        "stage": config.stage,
+        "step": step,
+        "preset": config.preset,
+        "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    (tmp / "config.json").write_text(json.dumps(description, indent=2))
+    torch.save(
+        {
+            "step": step,
+            "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(),
+            "rng": _rng_state(),
+        },
+        tmp / "state.pt",
+    )
+    shutil.rmtree(final, ignore_errors=True)
+    os.replace(tmp, final)
+    (root / LATEST).write_text(final.name + "\n")
+    for old in sorted(p for p in root.glob("step_*") if p.is_dir())[:-keep]:
+        shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def resolve_checkpoint(path: Path) -> Path:
+    """A checkpoint folder from a run folder, its checkpoints/ folder, `.../latest`, or the folder itself."""
+    path = Path(path)
+    for candidate in (path, path / CHECKPOINTS):
+        pointer = candidate / LATEST
+        if pointer.is_file():
+            return candidate / pointer.read_text().strip()
+    if path.name == LATEST and path.is_file():
+        return path.parent / path.read_text().strip()
+    if (path / "model.safetensors").is_file():
+        return path
+    raise FileNotFoundError(
+        f"no checkpoint at {path}: expected a run folder or checkpoints/step_N with model.safetensors"
+    )
+
+
+def read_checkpoint(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """(weights, description) of a checkpoint folder (safetensors + JSON: nothing is unpickled)."""
+    folder = resolve_checkpoint(path)
+    return load_file(str(folder / "model.safetensors")), json.loads((folder / "config.json").read_text())
+
+
+# ---- the loop ---------------------------------------------------------------------------------------------
+
+
+def _lr_lambda(warmup: int) -> Any:
+    return lambda step: min(1.0, (step + 1) / warmup) if warmup > 0 else 1.0
+
+
+def _batches(loader: Any, epoch_seed: int, skip: int, device: Any) -> Iterator[Any]:
+    """Endless batches on `device`. Each epoch's order is drawn from its own generator seeded with
+    (seed, epoch), not from the global RNG, so a resumed run sees exactly the batches the original would."""
+    from torch.utils.data import RandomSampler
+
+    epoch = skip // max(1, len(loader))
+    skip %= max(1, len(loader))
+    while True:
+        # the loader draws its workers' base seed and the sampler its permutation: both from this generator,
+        # never from the global RNG (whose state a resumed run restores *before* making its iterator)
+        generator = torch.Generator().manual_seed(epoch_seed * 100_003 + epoch)
+        loader.generator = generator
+        if isinstance(loader.sampler, RandomSampler):
+            loader.sampler.generator = generator
+        for i, batch in enumerate(loader):
+            if i < skip:
+                continue
+            yield {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+        skip = 0
+        epoch += 1
+
+
+def train(config: TrainConfig, *, log: Any = print) -> Path:
+    """Run (or resume) one stage; returns the last checkpoint folder."""
+    from accelerate import Accelerator
+    from tqdm import tqdm
+
+    from train.data import build_dataloader, check_dataset
+    from train.model import VTAM
+
+    if config.dataset is None:
+        raise ValueError("name the training dataset: --dataset PATH (made by `vtam convert`)")
+    check_dataset(config, config.dataset)
+    run = config.out
+    run.mkdir(parents=True, exist_ok=True)
+    plugin = None
+    if config.deepspeed is not None:
+        # the paper's ZeRO-2 (train/deepspeed_zero2.json); launch with `accelerate launch -m vtam train ...`
+        if not torch.cuda.is_available():
+            raise ValueError("--deepspeed needs GPUs; on this machine train without it")
+        from accelerate.utils import DeepSpeedPlugin
+
+        plugin = DeepSpeedPlugin(hf_ds_config=str(config.deepspeed))
+    accelerator = Accelerator(
+        mixed_precision=config.mixed_precision if torch.cuda.is_available() else "no",
+        cpu=not torch.cuda.is_available(),
+        deepspeed_plugin=plugin,
+    )
+    torch.manual_seed(config.seed)
+    np.random.seed(config.seed)
+    random.seed(config.seed)
+
+    loader, normalizer = build_dataloader(config, config.dataset, run / "cache", shuffle=True)
+    model = VTAM(config)
+    start_step = 0
+    if config.resume:
+        folder = resolve_checkpoint(run)
+        weights, description = read_checkpoint(folder)
+        model.load_state_dict(weights)
+        start_step = int(description["step"])
+        log(f"resuming {folder} at step {start_step}")
+    elif config.init is not None and Path(config.init).suffix == ".safetensors":
+        # a GE-base / LTX-Video style backbone checkpoint (local file): load what matches, report the rest
+        from train.model import load_backbone_checkpoint
+
+        log(load_backbone_checkpoint(model, Path(config.init)).summary())
+    elif config.init is not None:
+        weights, description = read_checkpoint(config.init)
+        missing, unexpected = model.load_state_dict(weights, strict=False)
+        log(
+            f"initialised from {resolve_checkpoint(config.init)} (stage {description.get('stage')}): "
+            f"{len(missing)} missing, {len(unexpected)} unexpected keys"
+        )
+    model.freeze_for(config.stage)
+    params = [p for p in model.trainable_parameters(config.stage) if p.requires_grad]
+    optimizer = torch.optim.AdamW(
+        params, lr=config.optim.lr, betas=config.optim.betas, weight_decay=config.optim.weight_decay
+    )
+    # accelerate scales a DeepSpeed warm-up by the process count; this LambdaLR counts optimizer steps itself
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_lambda(config.optim.warmup_steps))
+    if config.resume:
+        state = torch.load(resolve_checkpoint(run) / "state.pt", weights_only=True)
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        _restore_rng(state["rng"])
+    model, optimizer = accelerator.prepare(model, optimizer)
+    if accelerator.num_processes > 1:  # shard the data across processes; one process keeps its own sampler
+        loader = accelerator.prepare_data_loader(loader)
+    loss_fn = model.stage1_loss if config.stage == 1 else model.stage2_loss
+    batches = _batches(loader, config.seed, start_step, accelerator.device)
+    metrics = (run / "metrics.jsonl").open("a")
+    norm = normalizer.to_dict()
+    last = run
+    step = start_step
+    bar = tqdm(total=config.steps, initial=start_step, desc=f"stage {config.stage}", disable=None)
+    try:
+        while step < config.steps:
+            t0 = time.perf_counter()
+            batch = next(batches)
+            model.train()
+            with accelerator.autocast():
+                losses = loss_fn(batch)
+            accelerator.backward(losses["loss"])
+            if accelerator.sync_gradients:
+                accelerator.clip_grad_norm_(params, config.optim.grad_clip)
+            optimizer.step()
+            scheduler.step()
+            optimizer.zero_grad(set_to_none=True)
+            step += 1
+            dt = time.perf_counter() - t0
+            bar.update(1)
+            losses = {k: v.detach() for k, v in losses.items()}
+            if not math.isfinite(float(losses["loss"])):
+                raise FloatingPointError(
+                    f"the loss is {float(losses['loss'])} at step {step}; lower --optim.lr"
+                )
+            if step % config.log_every == 0 or step == config.steps:
+                size = int(next(iter(batch.values())).shape[0]) * accelerator.num_processes
+                record = {
+                    "step": step,
+                    "stage": config.stage,
+                    **{
+                        ("loss" if k == "loss" else f"loss/{k}"): float(v.detach()) for k, v in losses.items()
+                    },
+                    "lr": scheduler.get_last_lr()[0],
+                    "step_time_s": dt,
+                    "samples_per_s": size / dt if dt > 0 else None,
+                    "time": time.time(),
+                }
+                if accelerator.is_main_process:
+                    metrics.write(json.dumps(record) + "\n")
+                    metrics.flush()
+                bar.set_postfix(loss=f"{record['loss']:.4f}")
+            if step % config.checkpoint_every == 0 or step == config.steps:
+                last = _save(accelerator, run, step, model, optimizer, scheduler, config, norm)
+    except KeyboardInterrupt:
+        log(f"\ninterrupted at step {step}: saving a checkpoint")
+        last = _save(accelerator, run, step, model, optimizer, scheduler, config, norm)
+        raise
+    finally:
+        bar.close()
+        metrics.close()
+    return last
+
+
+def _save(
+    accelerator: Any,
+    run: Path,
+    step: int,
+    model: Any,
+    optimizer: Any,
+    scheduler: Any,
+    config: TrainConfig,
+    norm: dict[str, Any],
+) -> Path:
+    accelerator.wait_for_everyone()
+    if not accelerator.is_main_process:
+        return run
+    return save_checkpoint(run, step, accelerator.unwrap_model(model), optimizer, scheduler, config, norm)
+
+
+def _rng_state() -> dict[str, Any]:
+    """Every random state the loop draws from, as tensors and numbers (loadable with weights_only)."""
+    _, keys, pos, has_gauss, cached = np.random.get_state()
+    _, values, gauss = random.getstate()
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": torch.from_numpy(np.asarray(keys, dtype=np.int64)),
+        "numpy_pos": int(pos),
+        "numpy_gauss": [int(has_gauss), float(cached)],
+        "python": torch.tensor(values, dtype=torch.int64),
+        "python_gauss": None if gauss is None else float(gauss),
+    }
+
+
+def _restore_rng(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    has_gauss, cached = state["numpy_gauss"]
+    np.random.set_state(
+        ("MT19937", state["numpy"].numpy().astype(np.uint32), state["numpy_pos"], has_gauss, cached)
+    )
+    random.setstate((3, tuple(int(v) for v in state["python"].tolist()), state["python_gauss"]))
