@@ -132,9 +132,6 @@ class Rig:
             with contextlib.suppress(Exception):
                 arm.stop()
 
-    def device(self, role: Role) -> Any:
-        return self.devices.get(role)
-
     # ---- threads ------------------------------------------------------------------------------------------
     def _read_loop(self, role: Role, device: Any) -> None:
         name = device.streams()[0].name

@@ -97,8 +97,11 @@ def test_round_trip_every_message(tmp_path: Path) -> None:
             episode_id="abc", task="pick", instruction="pick it", operator="ada", rig={"name": "sim"}
         )
         recorder.start(path, info)
+        assert recorder.recording and recorder.failure is None
         sent = feed(recorder, 300, now_ns())
+        assert recorder.elapsed_s() > 0
         result = recorder.stop(Outcome(success=True, notes="clean grasp"))
+        assert not recorder.recording and recorder.counts() == {}
     assert is_complete(path)
     got = read_all(path)
     topics = {"/front/image", "/tactile/image", "/arm/state", "/tf", "/gripper/state", "/teleop/command"}

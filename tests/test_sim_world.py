@@ -53,3 +53,24 @@ def test_tactile_image_changes_when_and_only_when_in_contact() -> None:
     # without contact frames differ from the reference by sensor noise only
     assert max(free) < 3.0
     assert min(pressed) > 2 * max(free)
+
+
+def test_emergency_stop_holds_the_arm_until_resumed() -> None:
+    from collect.config import SimArmConfig
+    from collect.kinematics import HOME_JOINTS
+    from collect.sim.devices import SimArm
+    from collect.sim.world import SimWorld
+
+    world = SimWorld(seed=0)
+    arm = SimArm("arm", SimArmConfig(), world)
+    target = HOME_JOINTS + np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0])
+    assert arm.command_joints(target) is not None
+    world.step_for_test(0.1)
+    moving = world.snapshot().joints.copy()
+    arm.stop()
+    assert arm.command_joints(target) is None  # rejected while stopped
+    held = world.step_for_test(0.5).joints
+    np.testing.assert_allclose(held, moving, atol=1e-9)
+    arm.resume()
+    assert arm.command_joints(target) is not None
+    np.testing.assert_allclose(world.step_for_test(1.0).joints, target, atol=1e-6)
