@@ -116,3 +116,28 @@ def test_impossible_configs_fail_before_any_compute(tmp_path: Path, args: list[s
 def test_config_errors_name_the_field() -> None:
     with pytest.raises(ConfigError, match=r"data\.height"):
         dataclasses.replace(preset("tiny"), data=dataclasses.replace(preset("tiny").data, height=60))
+
+
+def test_learning_works_in_both_stages(dataset: Path, tmp_path: Path) -> None:
+    """60 steps of the tiny preset on the sim dataset. At initialisation the flow-matching loss is about what a
+    zero velocity costs (~2 per normalised channel group: eps and x0 are both ~N(0, 1)); a few dozen AdamW steps
+    learn the linear part of velocity = eps - x0 from x_t and the data's means, which measured 0.45x (stage I)
+    and 0.77x (stage II, three loss terms) of the first steps' loss. The thresholds leave room for noise."""
+
+    def mean_loss(run: Path, part: slice) -> float:
+        losses = [json.loads(line)["loss"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+        return sum(losses[part]) / len(losses[part])
+
+    base = tiny(dataset, tmp_path / "s1", steps=60, checkpoint_every=60)
+    train(base, log=lambda line: None)
+    stage2 = dataclasses.replace(
+        base,
+        out=tmp_path / "s2",
+        stage=2,
+        init=tmp_path / "s1",
+        optim=dataclasses.replace(base.optim, lr=3e-3),
+    )
+    train(stage2, log=lambda line: None)
+    for run, factor in ((tmp_path / "s1", 0.7), (tmp_path / "s2", 0.9)):
+        first, last = mean_loss(run, slice(0, 5)), mean_loss(run, slice(-5, None))
+        assert last < factor * first, f"{run.name}: loss {first:.3f} -> {last:.3f}"
