@@ -141,3 +141,49 @@ def test_learning_works_in_both_stages(dataset: Path, tmp_path: Path) -> None:
     for run, factor in ((tmp_path / "s1", 0.7), (tmp_path / "s2", 0.9)):
         first, last = mean_loss(run, slice(0, 5)), mean_loss(run, slice(-5, None))
         assert last < factor * first, f"{run.name}: loss {first:.3f} -> {last:.3f}"
+
+
+def test_ctrl_c_saves_a_checkpoint_that_resumes(dataset: Path, tmp_path: Path) -> None:
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    cmd = [
+        sys.executable,
+        "-m",
+        "vtam",
+        "train",
+        "--preset",
+        "tiny",
+        "--dataset",
+        str(dataset),
+        "--out",
+        str(out),
+    ]
+    proc = subprocess.Popen(
+        [*cmd, "--steps", "100000", "--checkpoint-every", "100000"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        metrics = out / "metrics.jsonl"
+        while time.monotonic() < deadline and (
+            not metrics.exists() or len(metrics.read_text().splitlines()) < 3
+        ):
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGINT)
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, stderr.decode()[-2000:]
+    assert "--resume" in stderr.decode()
+    _, description = read_checkpoint(out)
+    stopped = description["step"]
+    assert stopped >= 3
+    done = subprocess.run(
+        [*cmd, "--steps", str(stopped + 2), "--resume"], capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stderr
+    assert read_checkpoint(out)[1]["step"] == stopped + 2
