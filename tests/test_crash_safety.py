@@ -162,6 +162,9 @@ def test_disk_full_stops_cleanly_and_keeps_a_valid_file(small_disk: Path, reserv
     check = scan(result.path)
     if reserve_mib:  # stopped above the reserve: finished normally, with its summary and outcome
         assert check.complete and "nearly full" in result.outcome.notes
+        with result.path.open("rb") as f:
+            outcome = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}["outcome"]
+        assert outcome["stop_reason"] == "disk_full" and "nearly full" in outcome["notes"]
     else:  # the write itself failed: cut back to the last whole chunk and sealed (no summary)
         assert check.error is not None and "summary" in check.error
     assert len(messages(result.path)) > 100

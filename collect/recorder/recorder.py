@@ -219,14 +219,15 @@ class Recorder:
             self._writer = None
             report = SyncReport.build(list(active.accumulators.values()))
             file = active.file
+            if active.failure is not None:  # e.g. the disk ran low: said in the file's outcome record too
+                outcome.notes = (outcome.notes + f"\n[recorder] {active.failure}").strip()
             if not active.broken:
                 try:
                     file.finish(outcome, report.to_dict())
                 except OSError as e:
                     self._fail(active, e)
+                    outcome.notes = (outcome.notes + f"\n[recorder] {active.failure}").strip()
             status = "interrupted" if active.broken else "complete"
-            if active.failure is not None:
-                outcome.notes = (outcome.notes + f"\n[recorder] {active.failure}").strip()
             result = EpisodeResult(
                 path=file.path,
                 sidecar=sidecar_path(file.path),
