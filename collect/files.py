@@ -6,6 +6,7 @@ import contextlib
 import json
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -35,3 +36,37 @@ def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
+
+
+class FolderLockedError(RuntimeError):
+    """Another process holds the folder's lock; the message names it and its pid."""
+
+
+@contextlib.contextmanager
+def folder_lock(folder: Path, *, what: str) -> Iterator[None]:
+    """Hold `folder/.lock` exclusively (fcntl, released when the process dies) for the duration.
+
+    A second recorder in the same folder would otherwise take the first one's unfinished episode for a
+    crashed one and "recover" it while it is still being written.
+    """
+    import fcntl
+
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / ".lock"
+    handle = path.open("a+")
+    try:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "another process"
+            raise FolderLockedError(
+                f"{folder} is in use by {holder}; wait for it to finish or choose another folder for {what}"
+            ) from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"pid {os.getpid()} ({what})")
+        handle.flush()
+        yield
+    finally:
+        handle.close()

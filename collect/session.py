@@ -18,7 +18,7 @@ from collect import __version__
 from collect.clock import now_ns
 from collect.config import RigConfig
 from collect.devices import DeviceError, Frame
-from collect.files import write_json_atomic
+from collect.files import folder_lock, write_json_atomic
 from collect.recorder.episode import (
     EpisodeInfo,
     Outcome,
@@ -97,9 +97,20 @@ def record_episodes(
 ) -> list[EpisodeResult]:
     """Record `plan.episodes` episodes of `plan.seconds` each into `plan.out`, one MCAP per episode."""
     rig_config = rig_config or RigConfig(seed=plan.seed)
-    plan.out.mkdir(parents=True, exist_ok=True)
-    recover_folder(plan.out, log=log)
     results: list[EpisodeResult] = []
+    with folder_lock(plan.out, what="recording"):
+        recover_folder(plan.out, log=log)
+        _record(plan, rig_config, settings, results, log)
+    return results
+
+
+def _record(
+    plan: SessionPlan,
+    rig_config: RigConfig,
+    settings: RecorderSettings | None,
+    results: list[EpisodeResult],
+    log: Callable[[str], None],
+) -> None:
     with Rig(rig_config) as rig, Recorder(rig.streams(), settings) as recorder:
         rig.subscribe(recorder.sink)
         _wait_until_live(rig)
@@ -140,7 +151,6 @@ def record_episodes(
                 break
             if plan.reset_seconds > 0 and index + 1 < plan.episodes:
                 time.sleep(plan.reset_seconds)
-    return results
 
 
 def _store_tactile_reference(rig: Rig, recorder: Recorder) -> None:

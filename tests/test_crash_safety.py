@@ -170,3 +170,15 @@ def test_disk_full_stops_cleanly_and_keeps_a_valid_file(small_disk: Path, reserv
     assert len(messages(result.path)) > 100
     assert other.read_bytes() == b"x" * 1024
     assert any("stopping the session" in line for line in logs)
+
+
+def test_a_second_recorder_in_the_same_folder_is_refused(tmp_path: Path) -> None:
+    from collect.files import folder_lock
+
+    out = tmp_path / "rec"
+    with folder_lock(out, what="recording"):
+        second = run_vtam("record", "--out", str(out), "--seconds", "1")
+        recover = run_vtam("record", "--recover", str(out / "some.mcap"))
+    assert second.returncode == 2 and "in use by pid" in second.stderr and "Traceback" not in second.stderr
+    assert recover.returncode == 2 and "in use by pid" in recover.stderr
+    assert not list(out.glob("*.mcap"))

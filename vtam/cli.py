@@ -52,14 +52,17 @@ class Record:
     def run(self) -> int:
         from collect.config import ConfigError, RigConfig
         from collect.devices import DeviceError
+        from collect.files import FolderLockedError, folder_lock
         from collect.recorder.recorder import RecorderError, RecorderSettings
         from collect.recorder.recover import RecoveryError
         from collect.session import SessionPlan, record_episodes, recover_episode
 
         if self.recover is not None:
             try:
-                report = recover_episode(self.recover)
-            except (RecoveryError, OSError) as e:
+                # never "repair" a file that a recorder in that folder is still writing
+                with folder_lock(self.recover.parent, what="recovery"):
+                    report = recover_episode(self.recover)
+            except (RecoveryError, FolderLockedError, OSError) as e:
                 print(f"error: {e}", file=sys.stderr)
                 return 2
             print(report.summary())
@@ -89,7 +92,7 @@ class Record:
                 jpeg_quality=self.jpeg_quality, min_free_bytes=int(self.min_free_gb * 2**30)
             )
             results = record_episodes(plan, rig, settings)
-        except (ConfigError, DeviceError, RecorderError, OSError) as e:
+        except (ConfigError, DeviceError, RecorderError, FolderLockedError, OSError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:
