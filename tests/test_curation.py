@@ -370,7 +370,9 @@ def test_recordings_folder_list_relabel_annotate_delete_restore(folder: Path) ->
 
     assert curation.delete(folder, [names[0], 2]) == [names[0], names[2]]
     live = {names[1], sidecar_path(Path(names[1])).name}
-    assert {p.name for p in folder.iterdir() if p.is_file()} == live
+    assert {
+        p.name for p in folder.iterdir() if p.is_file() and p.name != ".lock"
+    } == live  # the recording lock stays
     assert (folder / ".trash" / names[0]).is_file() and (
         folder / ".trash" / sidecar_path(Path(names[0]))
     ).is_file()
