@@ -14,7 +14,6 @@ import time
 import cv2
 import numpy as np
 
-from collect.kinematics import link_poses, tcp_pose
 from collect.sim.render import CameraModel, SceneRenderer, front_camera_pose, wrist_camera_pose
 from collect.sim.state import WorldSnapshot
 
@@ -33,23 +32,7 @@ def sweep(frames: int) -> list[WorldSnapshot]:
         t = k / 30.0
         joints = _READY + _SWING * np.sin(2.0 * np.pi * rates * t)
         gripper = 425.0 + 425.0 * np.cos(2.0 * np.pi * 0.4 * t)
-        snapshots.append(
-            WorldSnapshot(
-                t_ns=int(t * 1e9),
-                joints=joints,
-                joint_velocities=np.zeros(6),
-                link_poses=link_poses(joints),
-                tcp_pose=tcp_pose(joints),
-                gripper_position=float(gripper),
-                gripper_target=float(gripper),
-                chip_pose=chip,
-                chip_size=(0.05, 0.035, 0.006),
-                chip_grasped=False,
-                plate_position=np.array([0.5, -0.25, 0.0]),
-                plate_radius=0.09,
-                contact=None,
-            )
-        )
+        snapshots.append(WorldSnapshot.posed(joints, gripper=gripper, chip_pose=chip, t_ns=int(t * 1e9)))
     return snapshots
 
 

@@ -36,22 +36,7 @@ def snapshot(
     chip = np.eye(4)
     chip[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
     chip[:3, 3] = chip_xyz
-    joints = np.asarray(joints, dtype=float)
-    return WorldSnapshot(
-        t_ns=0,
-        joints=joints,
-        joint_velocities=np.zeros(6),
-        link_poses=link_poses(joints),
-        tcp_pose=tcp_pose(joints),
-        gripper_position=gripper,
-        gripper_target=gripper,
-        chip_pose=chip,
-        chip_size=(0.05, 0.035, 0.006),
-        chip_grasped=False,
-        plate_position=np.array([0.5, -0.25, 0.0]),
-        plate_radius=0.09,
-        contact=None,
-    )
+    return WorldSnapshot.posed(joints, gripper=gripper, chip_pose=chip)
 
 
 def to_pixels(pose: np.ndarray, points_world: np.ndarray) -> np.ndarray:

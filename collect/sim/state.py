@@ -37,3 +37,28 @@ class WorldSnapshot:
     plate_position: np.ndarray  # (3,) centre of the target plate on the table
     plate_radius: float
     contact: TactileContact | None  # None when the tactile finger touches nothing
+
+    @classmethod
+    def posed(
+        cls, joints: np.ndarray, *, gripper: float, chip_pose: np.ndarray, t_ns: int = 0
+    ) -> WorldSnapshot:
+        """A still world with the arm at `joints`, the chip at `chip_pose` on the table, nothing in contact
+        (for rendering tests and benchmarks that pose the scene by hand)."""
+        from collect.kinematics import link_poses, tcp_pose
+
+        q = np.asarray(joints, dtype=float)
+        return cls(
+            t_ns=t_ns,
+            joints=q,
+            joint_velocities=np.zeros(6),
+            link_poses=link_poses(q),
+            tcp_pose=tcp_pose(q),
+            gripper_position=float(gripper),
+            gripper_target=float(gripper),
+            chip_pose=chip_pose,
+            chip_size=(0.05, 0.035, 0.006),
+            chip_grasped=False,
+            plate_position=np.array([0.5, -0.25, 0.0]),
+            plate_radius=0.09,
+            contact=None,
+        )
