@@ -136,6 +136,9 @@ class TrainConfig:
         None  # stage 2: the stage-1 checkpoint; stage 1: optionally a GE-base style checkpoint
     )
     vae_path: Path | None = None  # a local diffusers folder with LTX-Video's VAE (no hub downloads)
+    # a local T5 encoder folder for the caption embeddings (train/text.py; no hub downloads); without one the
+    # captions are a stand-in embedding per task string, so the policy is conditioned on task identity only
+    text_encoder: Path | None = None
     resume: bool = False  # continue from the latest checkpoint in `out`
     steps: int = 50_000
     seed: int = 0

@@ -33,8 +33,9 @@ new build removes the caches of the same dataset folder and windows built from a
 With ``data.latent_cache = False`` (or no cache given) items are decoded by lerobot and encoded per sample
 (slow; the reference for the cache and a fallback).
 
-Without a text encoder, captions are a *stand-in*: a fixed random embedding per task string, seeded from the
-string. The policy is then conditioned on which task it is doing, not on the language of the instruction.
+Captions are cached per task string (`CaptionCache`): T5 embeddings of the instruction from the local encoder
+in ``text_encoder`` (`train.text`), or without one a *stand-in*, a fixed random embedding seeded from the
+string, with which the policy is conditioned on which task it is doing, not on the language of the instruction.
 """
 
 from __future__ import annotations
@@ -254,47 +255,93 @@ class Normalizer:
 class CaptionCache:
     """One caption embedding (caption_tokens, caption_channels) + mask (caption_tokens,) per task string.
 
-    Computed once and stored as ``cache_dir/captions/<hash>.safetensors``. There is no text encoder yet: the
-    embedding is a *stand-in*, standard-normal values seeded from the task string (every token valid), so the
-    policy is conditioned on task identity, not on language. A real T5 encoder will plug in here.
+    Computed once and stored as ``cache_dir/captions/<key>.safetensors``, the key hashing the task, the caption
+    shape and what made the embedding. With ``config.text_encoder`` (a local T5 folder, `train.text`) that is
+    the encoder's fingerprint, so another encoder never reuses these embeddings; the encoder is loaded only
+    when some task is not cached yet, on `device`, and freed as soon as the missing tasks are encoded.
+
+    Without a text encoder the embedding is a *stand-in*: standard-normal values seeded from the task string
+    (every token valid), so the policy is conditioned on task identity, not on language.
     """
 
-    KIND = "standin-v1"
+    STANDIN = "standin-v1"
+    ENCODED = "t5-v1"
 
-    def __init__(self, config: TrainConfig, cache_dir: Path) -> None:
+    def __init__(
+        self, config: TrainConfig, cache_dir: Path, *, device: str | torch.device | None = None
+    ) -> None:
+        from train.text import inspect_text_encoder
+
         self.tokens = config.model.caption_tokens
         self.channels = config.model.caption_channels
         self.dir = Path(cache_dir) / "captions"
+        # checked here, before any compute: a wrong folder or width fails with the fix in the message
+        self.encoder = (
+            None
+            if config.text_encoder is None
+            else inspect_text_encoder(config.text_encoder, channels=self.channels)
+        )
+        self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         self.computed = 0  # embeddings computed (not read back) by this instance: for tests and logs
         self._memory: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
 
+    @property
+    def kind(self) -> str:
+        return self.STANDIN if self.encoder is None else f"{self.ENCODED}:{self.encoder.fingerprint}"
+
     def path(self, task: str) -> Path:
-        key = hashlib.sha256(f"{self.KIND}:{self.tokens}:{self.channels}:{task}".encode()).hexdigest()[:32]
+        key = hashlib.sha256(f"{self.kind}:{self.tokens}:{self.channels}:{task}".encode()).hexdigest()[:32]
         return self.dir / f"{key}.safetensors"
 
     def get(self, task: str) -> tuple[torch.Tensor, torch.Tensor]:
         """(caption (L, C) float32, mask (L,) bool) of `task`, from memory, disk, or computed and stored."""
+        return self.get_many([task])[0]
+
+    def get_many(self, tasks: list[str]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """`get` for several tasks; those not cached are computed together (one encoder load at most)."""
         from safetensors.torch import load_file, save_file
 
-        if task in self._memory:
-            return self._memory[task]
-        path = self.path(task)
-        if path.is_file():
-            tensors = load_file(path)
-            out = (tensors["caption"], tensors["mask"].bool())
-        else:
-            seed = int.from_bytes(hashlib.sha256(task.encode()).digest()[:8], "little")
-            generator = torch.Generator().manual_seed(seed)
-            caption = torch.randn(self.tokens, self.channels, generator=generator)
-            mask = torch.ones(self.tokens, dtype=torch.bool)
+        missing = []
+        for task in dict.fromkeys(tasks):
+            if task in self._memory:
+                continue
+            path = self.path(task)
+            if path.is_file():
+                tensors = load_file(path)
+                self._memory[task] = (tensors["caption"], tensors["mask"].bool())
+            else:
+                missing.append(task)
+        if missing:
+            captions, masks = self._compute(missing)
             self.dir.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(f".tmp-{os.getpid()}")
-            save_file({"caption": caption, "mask": mask.to(torch.uint8)}, tmp, metadata={"task": task})
-            os.replace(tmp, path)
-            self.computed += 1
-            out = (caption, mask)
-        self._memory[task] = out
-        return out
+            for task, caption, mask in zip(missing, captions, masks, strict=True):
+                path = self.path(task)
+                tmp = path.with_suffix(f".tmp-{os.getpid()}")
+                metadata = {"task": task, "kind": self.kind}
+                if self.encoder is not None:
+                    metadata["encoder"] = str(self.encoder.path)
+                save_file({"caption": caption, "mask": mask.to(torch.uint8)}, tmp, metadata=metadata)
+                os.replace(tmp, path)
+                self._memory[task] = (caption, mask)
+            self.computed += len(missing)
+        return [self._memory[task] for task in tasks]
+
+    def _compute(self, tasks: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N, L, C) float32 captions and (N, L) bool masks for `tasks`."""
+        if self.encoder is None:
+            captions = []
+            for task in tasks:
+                seed = int.from_bytes(hashlib.sha256(task.encode()).digest()[:8], "little")
+                generator = torch.Generator().manual_seed(seed)
+                captions.append(torch.randn(self.tokens, self.channels, generator=generator))
+            return torch.stack(captions), torch.ones(len(tasks), self.tokens, dtype=torch.bool)
+        from train import text
+
+        logger.info("encoding %d task captions with %s", len(tasks), self.encoder.model)
+        with text.load_text_encoder(
+            self.encoder.path, tokens=self.tokens, channels=self.channels, device=self.device
+        ) as encoder:
+            return encoder.encode(tasks)
 
 
 # ---- frames -----------------------------------------------------------------------------------------------
@@ -551,7 +598,7 @@ class TrainingDataset(Dataset[dict[str, torch.Tensor]]):
         )
         self.episode = columns["episode_index"].astype(np.int64)
         self.task = columns["task_index"].astype(np.int64)
-        self.captions = [captions.get(task) for task in info.tasks]  # computed once, before any worker starts
+        self.captions = captions.get_many(info.tasks)  # computed once, before any worker starts
         self.views = tuple(config.data.views)
         self._lerobot: Any = None
 
@@ -643,14 +690,16 @@ def build_dataloader(
     shuffle: bool = True,
     vae: VideoVAE | None = None,
     log: Callable[[str], None] | None = None,
+    device: str | torch.device | None = None,
 ) -> tuple[DataLoader[dict[str, torch.Tensor]], Normalizer]:
     """Check the dataset, build (or reuse) the caption and latent caches, and return the loader + normaliser.
 
     Batches stack the item keys of `TrainingDataset` with a leading batch dimension B = optim.batch_size.
+    `device` runs the text encoder, if the config has one and some task's caption is not cached.
     """
     info = check_dataset(config, root)
     normalizer = Normalizer.from_dataset(info)
-    captions = CaptionCache(config, cache_dir)
+    captions = CaptionCache(config, cache_dir, device=device)
     vae = vae or load_vae(config)
     cache = LatentCache(config, info, cache_dir, vae).build(log=log) if config.data.latent_cache else None
     dataset = TrainingDataset(config, info, normalizer, captions, cache=cache, vae=None if cache else vae)

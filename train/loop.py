@@ -60,18 +60,18 @@ def config_from_dict(data: dict[str, Any], *, source: Path | None = None) -> Tra
     `source` (the checkpoint it was read from) so that it validates."""
     from train.config import DataConfig, LossConfig, ModelConfig, OptimConfig
 
+    optional_paths = ("dataset", "init", "vae_path", "text_encoder", "deepspeed")
+
     def build(cls: Any, values: dict[str, Any]) -> Any:
         fields = {f.name: f for f in dataclasses.fields(cls)}
         kwargs = {}
         for name, value in values.items():
             if name not in fields:
                 continue  # a field a later version removed: ignore rather than refuse an old checkpoint
-            default = (
-                getattr(cls(), name) if name not in ("dataset", "init", "vae_path", "deepspeed") else None
-            )
+            default = getattr(cls(), name) if name not in optional_paths else None
             if isinstance(default, tuple) and isinstance(value, list):
                 value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
-            if name in ("dataset", "init", "vae_path", "deepspeed", "out") and value is not None:
+            if name in (*optional_paths, "out") and value is not None:
                 value = Path(value)
             kwargs[name] = value
         return cls(**kwargs)
@@ -196,6 +196,10 @@ def train(config: TrainConfig, *, log: Any = print) -> Path:
     if config.dataset is None:
         raise ValueError("name the training dataset: --dataset PATH (made by `vtam convert`)")
     check_dataset(config, config.dataset)
+    if config.text_encoder is not None:
+        from train.text import inspect_text_encoder
+
+        inspect_text_encoder(config.text_encoder, channels=config.model.caption_channels)
     run = config.out
     run.mkdir(parents=True, exist_ok=True)
     plugin = None
@@ -215,7 +219,9 @@ def train(config: TrainConfig, *, log: Any = print) -> Path:
     np.random.seed(config.seed)
     random.seed(config.seed)
 
-    loader, normalizer = build_dataloader(config, config.dataset, run / "cache", shuffle=True)
+    loader, normalizer = build_dataloader(
+        config, config.dataset, run / "cache", shuffle=True, device=accelerator.device
+    )
     model = VTAM(config)
     start_step = 0
     if config.resume:
