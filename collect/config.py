@@ -132,11 +132,42 @@ class ScriptedTeleopConfig:
         return ScriptedTeleop(role, self, ctx.sim_world())
 
 
-DeviceConfig = SimCameraConfig | SimTactileConfig | SimArmConfig | SimGripperConfig | ScriptedTeleopConfig
+@dataclass(frozen=True)
+class TargetTeleopConfig:
+    """The app's target-pose input (its gizmo and keys); on the sim rig the scripted operator can take over."""
+
+    type: ClassVar[str] = "target"
+    max_speed_m_s: float = 0.25  # the commanded TCP never moves faster than this toward the target
+    max_rot_speed_rad_s: float = 1.5  # ... nor turns faster than this
+    autopilot: bool = True  # offer the simulated rig's scripted operator (set false on a real rig)
+
+    def build(self, role: Role, ctx: BuildContext) -> Device:
+        from collect.sim.teleop import ScriptedTeleop
+        from collect.teleop import TargetTeleop
+
+        scripted = ScriptedTeleop(role, ScriptedTeleopConfig(), ctx.sim_world()) if self.autopilot else None
+        return TargetTeleop(role, self, scripted)
+
+
+DeviceConfig = (
+    SimCameraConfig
+    | SimTactileConfig
+    | SimArmConfig
+    | SimGripperConfig
+    | ScriptedTeleopConfig
+    | TargetTeleopConfig
+)
 
 DEVICE_TYPES: dict[str, type[DeviceConfig]] = {
     c.type: c
-    for c in (SimCameraConfig, SimTactileConfig, SimArmConfig, SimGripperConfig, ScriptedTeleopConfig)
+    for c in (
+        SimCameraConfig,
+        SimTactileConfig,
+        SimArmConfig,
+        SimGripperConfig,
+        ScriptedTeleopConfig,
+        TargetTeleopConfig,
+    )
 }
 
 

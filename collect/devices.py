@@ -144,6 +144,10 @@ class Arm(Device, Protocol):
         """Stop motion now (emergency stop); safe to call from any thread, at any time."""
         ...
 
+    def resume(self) -> None:
+        """Accept motion commands again after `stop` (the operator cleared the emergency stop)."""
+        ...
+
 
 @runtime_checkable
 class Gripper(Device, Protocol):

@@ -44,6 +44,13 @@ class EpisodeAware(Protocol):
     def on_episode_start(self, index: int, seed: int) -> None: ...
 
 
+@runtime_checkable
+class Holdable(Protocol):
+    """Teleop inputs that can drop their target and hold the arm where it is."""
+
+    def hold(self) -> None: ...
+
+
 class Rig:
     def __init__(self, config: RigConfig | None = None, *, control_hz: float = 30.0) -> None:
         self.config = config or RigConfig()
@@ -131,6 +138,21 @@ class Rig:
         if isinstance(arm, Arm):
             with contextlib.suppress(Exception):
                 arm.stop()
+
+    def resume(self) -> None:
+        """Clear an emergency stop: the arm accepts commands again and teleop resumes from where it is."""
+        arm = self.devices.get("arm")
+        if isinstance(arm, Arm):
+            arm.resume()
+        teleop = self.devices.get("teleop")
+        if isinstance(teleop, Holdable):
+            teleop.hold()  # never resume toward a target set before the stop
+        self.errors.pop("teleop", None)
+        self.teleop_enabled.set()
+
+    @property
+    def stopped(self) -> bool:
+        return not self.teleop_enabled.is_set()
 
     # ---- threads ------------------------------------------------------------------------------------------
     def _read_loop(self, role: Role, device: Any) -> None:

@@ -113,7 +113,7 @@ def _record(
 ) -> None:
     with Rig(rig_config) as rig, Recorder(rig.streams(), settings) as recorder:
         rig.subscribe(recorder.sink)
-        _wait_until_live(rig)
+        wait_until_live(rig)
         judge = next((d for d in rig.devices.values() if isinstance(d, GroundTruth)), None)
         for index in range(plan.episodes):
             rig.start_episode(index, seed=plan.seed * 100_003 + index)
@@ -169,7 +169,7 @@ def _store_tactile_reference(rig: Rig, recorder: Recorder) -> None:
             time.sleep(0.005)
 
 
-def _wait_until_live(rig: Rig, timeout_s: float = 10.0) -> None:
+def wait_until_live(rig: Rig, timeout_s: float = 10.0) -> None:
     """Every stream must deliver a first sample before recording starts; name the ones that do not."""
     deadline = time.monotonic() + timeout_s
     streams = [s.name for s in rig.streams() if s.kind != "teleop"]

@@ -1,3 +1,4 @@
 from vtam.cli import main
 
-main()
+if __name__ == "__main__":  # worker processes are spawned: they import this module without running it
+    main()

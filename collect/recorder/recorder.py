@@ -163,6 +163,12 @@ class Recorder:
         active = self._active
         return None if active is None else active.failure
 
+    @property
+    def path(self) -> Path | None:
+        """The episode file being written, if any."""
+        active = self._active
+        return None if active is None else active.file.path
+
     def elapsed_s(self) -> float:
         active = self._active
         return 0.0 if active is None else (now_ns() - active.started_ns) / 1e9
