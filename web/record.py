@@ -1,0 +1,479 @@
+"""The operator's recording loop, held by the server: idle -> countdown -> recording -> review -> reset -> idle.
+
+The session owns the running rig and the recorder for the app's whole life, so closing or reloading a tab
+never touches an episode. Every method that changes something takes the calling tab's id and checks, under
+one lock, that the tab holds control and that the action is allowed in the current state: the page's disabled
+buttons are only a hint (any websocket client can press any button). The emergency stop is the exception:
+every tab, watching or not, may press it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import getpass
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from collect import __version__
+from collect.clock import now_ns
+from collect.config import RigConfig, TargetTeleopConfig
+from collect.devices import Frame
+from collect.files import FolderLockedError, folder_lock
+from collect.monitor import RigMonitor, StreamHealth
+from collect.recorder.episode import EpisodeInfo, Outcome, episode_stem
+from collect.recorder.recorder import EpisodeResult, Recorder, RecorderError, RecorderSettings
+from collect.rig import Rig
+from collect.session import recover_folder
+from collect.sim.state import WorldSnapshot
+from collect.sim.world import SimWorld
+from collect.teleop import TargetTeleop
+from web.paths import DataRoot, check_name
+
+State = Literal["idle", "countdown", "recording", "review", "reset"]
+SILENT_STREAM_S = 2.0  # a stream silent this long during a recording stops the episode (kept, marked)
+
+
+class NotAllowed(RuntimeError):
+    """The action is not allowed now (another tab holds control, or the state does not permit it)."""
+
+
+@dataclass(frozen=True)
+class Setup:
+    """What the operator chose before recording."""
+
+    recordings: str = "demos"  # recording set: DATA/recordings/<recordings>/ (a dataset is converted from it)
+    task: str = "pick_place_chip"  # task name, in every episode and in the file names
+    instruction: str = "pick up the chip and place it on the plate"  # the language instruction
+    operator: str = field(default_factory=getpass.getuser)
+    countdown_s: float = 3.0  # between Start and the first recorded frame (0: none)
+    reset_s: float = 0.0  # pause after an episode is kept or discarded, to reset the scene
+    max_seconds: float = 300.0  # an episode stops by itself after this long
+    autopilot: bool = False  # the sim's scripted operator drives during recording (sim rig only)
+
+    def __post_init__(self) -> None:
+        check_name(self.recordings, what="recording set")
+        if not self.task.strip():
+            raise ValueError("the task needs a name, e.g. pick_place_chip")
+        if not self.instruction.strip():
+            raise ValueError("the task needs its language instruction, e.g. 'pick up the chip'")
+        if not self.operator.strip():
+            raise ValueError("enter the operator's name")
+        for name in ("countdown_s", "reset_s"):
+            if not 0 <= getattr(self, name) <= 60:
+                raise ValueError(f"{name.replace('_s', '')} must be between 0 and 60 seconds")
+        if not 1 <= self.max_seconds <= 3600:
+            raise ValueError("the maximum episode length must be between 1 s and 1 hour")
+
+
+@dataclass(frozen=True)
+class Review:
+    """The episode just recorded, waiting for the operator's verdict."""
+
+    path: Path
+    duration_s: float
+    counts: dict[str, int]
+    stop_reason: str
+    notes: str  # the recorder's own notes (why it stopped early), shown to the operator
+    sim_success: bool | None  # the simulator's ground truth, when there is one
+    sync_table: str
+    success: bool | None = None  # the operator's label so far
+    operator_notes: str = ""
+
+
+@dataclass(frozen=True)
+class Status:
+    """Everything a page shows, as one consistent snapshot."""
+
+    state: State
+    setup: Setup
+    controller: str | None
+    elapsed_s: float
+    countdown_left_s: float
+    reset_left_s: float
+    counts: dict[str, int]
+    episode: str | None  # file name being recorded
+    review: Review | None
+    estopped: bool
+    errors: dict[str, str]  # per device, plain words
+    health: list[StreamHealth]
+    message: str  # the last notable event, for the page's banner
+    episodes_in_set: int
+    can_autopilot: bool
+    version: int  # increases with every change of state, so pages redraw only when needed
+
+
+class RecordSession:
+    def __init__(
+        self,
+        data: DataRoot,
+        rig_config: RigConfig,
+        *,
+        settings: RecorderSettings | None = None,
+        setup: Setup | None = None,
+    ) -> None:
+        self.data = data.ensure()
+        self.rig_config = rig_config
+        self.settings = settings
+        self._setup = setup or Setup()
+        self._lock = threading.RLock()
+        self._stack = contextlib.ExitStack()
+        self._state: State = "idle"
+        self._controller: str | None = None
+        self._deadline = 0.0  # monotonic end of the countdown or reset period
+        self._review: Review | None = None
+        self._message = ""
+        self._version = 0
+        self._episode_index = 0
+        self._folder_lock: contextlib.ExitStack | None = None
+        self._listeners: list[Callable[[], None]] = []
+        self.rig: Rig
+        self.recorder: Recorder
+        self.monitor: RigMonitor
+        self.last_result: EpisodeResult | None = None
+
+    # ---- lifecycle ----------------------------------------------------------------------------------------
+    def __enter__(self) -> RecordSession:
+        try:
+            self.rig = self._stack.enter_context(Rig(self.rig_config))
+            self.recorder = self._stack.enter_context(Recorder(self.rig.streams(), self.settings))
+            self.monitor = RigMonitor(self.rig.streams())
+            self.rig.subscribe(self.monitor.add)
+            self.rig.subscribe(self.recorder.sink)
+            self._stack.callback(self._release_folder)
+            self._use_folder(self._setup.recordings)
+            self._next_scene()
+        except BaseException:
+            self._stack.close()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        with self._lock:
+            if self._state == "recording":
+                self._finish(Outcome(stop_reason="stopped", notes="[app] the app was closed while recording"))
+        self._stack.close()
+
+    def on_change(self, listener: Callable[[], None]) -> None:
+        """Call `listener` (no arguments, must return at once) after every change of state."""
+        self._listeners.append(listener)
+
+    @property
+    def teleop(self) -> TargetTeleop | None:
+        device = self.rig.devices.get("teleop")
+        return device if isinstance(device, TargetTeleop) else None
+
+    # ---- control of the session by one tab ------------------------------------------------------------------
+    def claim(self, client: str, *, force: bool = False) -> bool:
+        """Take control if nobody holds it (or `force`); returns whether `client` now holds it."""
+        with self._lock:
+            if self._controller is None or force or self._controller == client:
+                if self._controller != client:
+                    self._controller = client
+                    self._changed(f"control taken by {client}" if force else "")
+                return True
+            return False
+
+    def release(self, client: str) -> None:
+        """`client` gives up control (its tab closed): the arm holds where it is."""
+        with self._lock:
+            if self._controller == client:
+                self._controller = None
+                if self.teleop is not None:
+                    self.teleop.hold()
+                self._changed()
+
+    def _require(self, client: str, *states: State) -> None:
+        if self._controller != client:
+            raise NotAllowed("this tab is watching: press 'Take control' first")
+        if states and self._state not in states:
+            raise NotAllowed(f"not possible while {self._state}")
+
+    # ---- the loop -----------------------------------------------------------------------------------------
+    def configure(self, client: str, **changes: object) -> Setup:
+        """Change the setup (only between episodes); a new recording set is locked for this app."""
+        with self._lock:
+            self._require(client, "idle")
+            new = replace(self._setup, **changes)  # type: ignore[arg-type]  # validated by Setup itself
+            if new.autopilot and not (self.teleop is not None and self.teleop.can_autopilot):
+                raise NotAllowed("autopilot needs the simulated rig")
+            if new.recordings != self._setup.recordings:
+                self._use_folder(new.recordings)
+            self._setup = new
+            self._changed()
+            return new
+
+    def start(self, client: str) -> None:
+        with self._lock:
+            self._require(client, "idle")
+            if self.rig.stopped:
+                raise NotAllowed("the emergency stop is engaged: release it first")
+            if self._setup.countdown_s > 0:
+                self._state = "countdown"
+                self._deadline = time.monotonic() + self._setup.countdown_s
+                self._changed()
+            else:
+                self._begin()
+
+    def stop(self, client: str) -> None:
+        """Stop the recording (or cancel the countdown)."""
+        with self._lock:
+            self._require(client, "countdown", "recording")
+            if self._state == "countdown":
+                self._state = "idle"
+                self._changed("countdown cancelled")
+            else:
+                self._finish(Outcome(stop_reason="completed"))
+
+    def label(self, client: str, success: bool | None, notes: str | None = None) -> None:
+        with self._lock:
+            self._require(client, "review")
+            assert self._review is not None
+            self._review = replace(
+                self._review,
+                success=success,
+                operator_notes=self._review.operator_notes if notes is None else notes,
+            )
+            self._changed()
+
+    def keep(self, client: str) -> Path:
+        """Write the label and notes into the episode's sidecar and go on to the next episode."""
+        from dataset.curation import annotate, relabel
+
+        with self._lock:
+            self._require(client, "review")
+            review = self._review
+            assert review is not None
+            relabel(review.path.parent, review.path.name, review.success)
+            if review.operator_notes.strip():
+                notes = "\n".join(x for x in (review.notes, review.operator_notes.strip()) if x)
+                annotate(review.path.parent, review.path.name, notes=notes)
+            self._after_review(f"kept {review.path.name}")
+            return review.path
+
+    def discard(self, client: str) -> Path:
+        """Move the episode to the recording set's trash (it can be restored from the Curate view)."""
+        from dataset.curation import delete
+
+        with self._lock:
+            self._require(client, "review")
+            review = self._review
+            assert review is not None
+            delete(review.path.parent, review.path.name)
+            self._after_review(f"discarded {review.path.name} (restorable from the trash)")
+            return review.path
+
+    def emergency_stop(self, client: str | None = None) -> None:
+        """Stop the arm now. Any tab may press it; a recording in progress is stopped and kept for review."""
+        self.rig.emergency_stop()
+        with self._lock:
+            who = f" by {client}" if client else ""
+            if self._state == "recording":
+                self._finish(Outcome(stop_reason="stopped", notes=f"[app] emergency stop{who}"))
+            elif self._state == "countdown":
+                self._state = "idle"
+            self._changed(f"EMERGENCY STOP{who}: the arm is stopped")
+
+    def resume(self, client: str) -> None:
+        with self._lock:
+            self._require(client)
+            self.rig.resume()
+            self._changed("emergency stop released")
+
+    # ---- teleoperation (the gizmo, the keys and the gripper slider) ---------------------------------------
+    def set_target(self, client: str, position: np.ndarray, rotation: np.ndarray | None = None) -> None:
+        with self._lock:
+            self._require(client)
+            self._teleop().set_target(position, rotation)
+
+    def nudge(self, client: str, delta: np.ndarray) -> None:
+        with self._lock:
+            self._require(client)
+            self._teleop().nudge(delta)
+
+    def set_gripper(self, client: str, value: float) -> None:
+        with self._lock:
+            self._require(client)
+            self._teleop().set_gripper(value)
+
+    def _teleop(self) -> TargetTeleop:
+        teleop = self.teleop
+        if teleop is None:
+            raise NotAllowed("this rig's teleop input is not the app's target input (see the rig config)")
+        if teleop.autopilot:
+            raise NotAllowed("the autopilot is driving; stop the recording to take over")
+        return teleop
+
+    # ---- time passes ----------------------------------------------------------------------------------------
+    def tick(self) -> None:
+        """Advance timers and react to the recorder and the devices; the app calls this ~10 times a second."""
+        with self._lock:
+            now = time.monotonic()
+            if self._state == "countdown" and now >= self._deadline:
+                self._begin()
+            elif self._state == "recording":
+                failure = self.recorder.failure
+                silent = [
+                    h.name
+                    for h in self.monitor.snapshot()
+                    if h.kind != "teleop" and (h.age_s or 0) > SILENT_STREAM_S
+                ]
+                if failure is not None:
+                    self._finish(Outcome(stop_reason="stopped"))
+                elif silent:
+                    details = "; ".join(f"{k}: {v}" for k, v in self.rig.errors.items())
+                    self._finish(
+                        Outcome(
+                            stop_reason="device_error",
+                            notes=f"[app] no data from {', '.join(silent)}"
+                            + (f" ({details})" if details else ""),
+                        )
+                    )
+                elif self.recorder.elapsed_s() >= self._setup.max_seconds:
+                    self._finish(Outcome(stop_reason="completed", notes="[app] reached the maximum length"))
+            elif self._state == "reset" and now >= self._deadline:
+                self._state = "idle"
+                self._changed()
+
+    def status(self) -> Status:
+        with self._lock:
+            now = time.monotonic()
+            recording = self._state == "recording"
+            path = self.recorder.path if recording else None
+            return Status(
+                state=self._state,
+                setup=self._setup,
+                controller=self._controller,
+                elapsed_s=self.recorder.elapsed_s() if recording else 0.0,
+                countdown_left_s=max(0.0, self._deadline - now) if self._state == "countdown" else 0.0,
+                reset_left_s=max(0.0, self._deadline - now) if self._state == "reset" else 0.0,
+                counts=self.recorder.counts() if recording else {},
+                episode=path.name if path is not None else None,
+                review=self._review,
+                estopped=self.rig.stopped,
+                errors=dict(self.rig.errors),
+                health=self.monitor.snapshot(),
+                message=self._message,
+                episodes_in_set=self._episode_index,
+                can_autopilot=self.teleop is not None and self.teleop.can_autopilot,
+                version=self._version,
+            )
+
+    def objects(self) -> WorldSnapshot | None:
+        """Where the chip and the plate are: only the simulator knows (None on a real rig)."""
+        for device in self.rig.devices.values():
+            world = getattr(device, "world", None)
+            if isinstance(world, SimWorld):
+                return world.snapshot()
+        return None
+
+    def latest(self, stream: str) -> Frame | None:
+        sample = self.rig.latest(stream)
+        return sample if isinstance(sample, Frame) else None
+
+    # ---- internals (called with the lock held) ---------------------------------------------------------
+    def _begin(self) -> None:
+        setup = self._setup
+        start = now_ns()
+        folder = self.data.resolve("recordings", setup.recordings)
+        path = folder / f"{episode_stem(setup.task, start, self._episode_index)}.mcap"
+        info = EpisodeInfo(
+            episode_id=uuid.uuid4().hex,
+            task=setup.task,
+            instruction=setup.instruction,
+            operator=setup.operator,
+            rig=self.rig_config.to_dict(),
+            software_version=__version__,
+            start_time_ns=start,
+            extra={"kind": "demo", "index": str(self._episode_index), "seed": str(self._seed())},
+        )
+        try:
+            self.recorder.start(path, info, planned_seconds=min(setup.max_seconds, 120.0))
+        except RecorderError as e:
+            self._state = "idle"
+            self._changed(f"cannot start recording: {e}")
+            return
+        if setup.autopilot and self.teleop is not None:
+            self.teleop.set_autopilot(True)
+        self._state = "recording"
+        self._changed(f"recording {path.name}")
+
+    def _finish(self, outcome: Outcome) -> None:
+        teleop = self.teleop
+        if teleop is not None and teleop.autopilot:
+            teleop.set_autopilot(False)
+            teleop.hold()
+        sim_success = teleop.ground_truth() if teleop is not None else None
+        result = self.recorder.stop(outcome)
+        self.last_result = result
+        self._episode_index += 1
+        self._review = Review(
+            path=result.path,
+            duration_s=result.duration_s,
+            counts=result.counts,
+            stop_reason=result.outcome.stop_reason,
+            notes=result.outcome.notes,
+            sim_success=sim_success,
+            sync_table=result.sync.format_table(),
+            success=sim_success,
+        )
+        self._state = "review"
+        why = "" if result.outcome.stop_reason == "completed" else f" ({result.outcome.stop_reason})"
+        self._changed(f"saved {result.path.name}: {result.duration_s:.1f} s{why}; review it")
+
+    def _after_review(self, message: str) -> None:
+        self._review = None
+        self._next_scene()
+        if self._setup.reset_s > 0:
+            self._state = "reset"
+            self._deadline = time.monotonic() + self._setup.reset_s
+        else:
+            self._state = "idle"
+        self._changed(message)
+
+    def _seed(self) -> int:
+        return self.rig_config.seed * 100_003 + self._episode_index
+
+    def _next_scene(self) -> None:
+        """The sim lays out the next episode's scene now, so the operator sees it before pressing Start."""
+        self.rig.start_episode(self._episode_index, seed=self._seed())
+
+    def _use_folder(self, name: str) -> None:
+        folder = self.data.resolve("recordings", name)
+        stack = contextlib.ExitStack()
+        try:
+            stack.enter_context(folder_lock(folder, what="recording"))
+        except FolderLockedError as e:
+            raise NotAllowed(str(e)) from e
+        recovered = recover_folder(folder, log=lambda _line: None)
+        self._release_folder()
+        self._folder_lock = stack
+        self._episode_index = len(list(folder.glob("*.mcap")))
+        if recovered:
+            self._message = (
+                f"recovered {len(recovered)} interrupted episode(s) in {name}: review them in Curate"
+            )
+
+    def _release_folder(self) -> None:
+        if self._folder_lock is not None:
+            self._folder_lock.close()
+            self._folder_lock = None
+
+    def _changed(self, message: str = "") -> None:
+        if message:
+            self._message = message
+        self._version += 1
+        for listener in tuple(self._listeners):
+            listener()
+
+
+def app_rig(seed: int = 0) -> RigConfig:
+    """The simulated rig, driven by the app's target input (with the scripted operator as autopilot)."""
+    rig = RigConfig(seed=seed)
+    return replace(rig, devices={**rig.devices, "teleop": TargetTeleopConfig()})
