@@ -407,7 +407,9 @@ def convert(
     *,
     progress: Callable[[str, int, int], None] | None = None,
 ) -> ConvertReport:
-    """Convert `sources` into the dataset at `root` (created or extended), all-or-nothing."""
+    """Convert `sources` into the dataset at `root` (created or extended), all-or-nothing.
+
+    `progress(file name, done, total)` is called after each source, whether converted, skipped or dropped."""
     from collect import __version__
     from dataset.lerobot_writer import DatasetWriter, features
 
@@ -440,6 +442,8 @@ def convert(
                 prepared = future.result()
             except _Dropped as e:
                 report.episodes.append(EpisodeOutcome(source, "dropped", str(e)))
+                if progress is not None:
+                    progress(source.name, n, len(futures))
                 continue
             except EpisodeError as e:
                 for _, other in futures:
@@ -448,6 +452,8 @@ def convert(
                 raise
             if prepared.sha256 in known:
                 report.episodes.append(EpisodeOutcome(source, "skipped", "already in the dataset"))
+                if progress is not None:
+                    progress(source.name, n, len(futures))
                 continue
             timings["read_align"] += prepared.force_info["read_align_seconds"]
             timings["virtual_force"] += prepared.force_info["seconds"]
