@@ -227,10 +227,12 @@ def test_a_tiny_run_with_text_encoder_from_the_command_line(
     from vtam.cli import train_main
 
     run = tmp_path / "run"
+    cache = tmp_path / "cache"
     args = ["--preset", "tiny", "--dataset", str(tiny_dataset), "--out", str(run), "--text-encoder", str(t5)]
+    args += ["--cache-dir", str(cache)]
     assert train_main([*args, "--steps", "2"]) == 0
     assert loads == [t5]
-    captions = sorted((run / "cache" / "captions").glob("*.safetensors"))
+    captions = sorted((cache / "captions").glob("*.safetensors"))
     assert captions
     for path in captions:
         with safe_open(str(path), "pt") as f:

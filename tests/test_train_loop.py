@@ -36,7 +36,11 @@ def test_stage1_then_stage2_writes_checkpoints_and_metrics(dataset: Path, tmp_pa
     assert all({"loss", "lr", "step_time_s", "samples_per_s"} <= set(r) for r in lines)
     assert resolve_checkpoint(tmp_path / "s1") == s1
 
+    cache = dataset.resolve().parent / ".vtam-cache" / "latents"
+    built = {p: p.stat().st_mtime_ns for p in cache.rglob("*") if p.is_file()}
+    assert built, "stage 1 caches the latents beside the dataset, outside its run folder"
     s2 = train(tiny(dataset, tmp_path / "s2", stage=2, init=tmp_path / "s1", steps=3), log=lambda line: None)
+    assert {p: p.stat().st_mtime_ns for p in cache.rglob("*") if p.is_file()} == built  # reused, not rebuilt
     w1, w2 = load_file(str(s1 / "model.safetensors")), load_file(str(s2 / "model.safetensors"))
     backbone = [k for k in w1 if k.startswith("backbone.")]
     expert = [k for k in w1 if k.startswith("expert.")]

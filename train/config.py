@@ -139,6 +139,9 @@ class TrainConfig:
     # a local T5 encoder folder for the caption embeddings (train/text.py; no hub downloads); without one the
     # captions are a stand-in embedding per task string, so the policy is conditioned on task identity only
     text_encoder: Path | None = None
+    # latents and caption embeddings, keyed by dataset, VAE, encoder and preset, so both stages and every run on
+    # the same data share them; None: <dataset's parent>/.vtam-cache (beside the datasets, outside any one of them)
+    cache_dir: Path | None = None
     resume: bool = False  # continue from the latest checkpoint in `out`
     steps: int = 50_000
     seed: int = 0

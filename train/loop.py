@@ -42,6 +42,14 @@ CHECKPOINTS = "checkpoints"
 LATEST = "latest"
 
 
+def cache_folder(config: TrainConfig) -> Path:
+    """Where the latent and caption caches live: shared by both stages and by every run on the dataset."""
+    if config.cache_dir is not None:
+        return config.cache_dir
+    assert config.dataset is not None
+    return Path(config.dataset).resolve().parent / ".vtam-cache"
+
+
 def config_to_dict(config: TrainConfig) -> dict[str, Any]:
     def plain(value: Any) -> Any:
         if isinstance(value, Path):
@@ -220,7 +228,7 @@ def train(config: TrainConfig, *, log: Any = print) -> Path:
     random.seed(config.seed)
 
     loader, normalizer = build_dataloader(
-        config, config.dataset, run / "cache", shuffle=True, device=accelerator.device
+        config, config.dataset, cache_folder(config), shuffle=True, device=accelerator.device
     )
     model = VTAM(config)
     start_step = 0
