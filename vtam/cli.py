@@ -1,5 +1,6 @@
 """`vtam`: the project's one command line. Subcommands are a contract other tools script against.
 
+vtam app --port P --data DIR                                the browser app on the (simulated) rig
 vtam record --out DIR --episodes N --seconds S --task NAME   record N episodes on the (simulated) rig
 vtam record --recover FILE                                  repair a truncated episode in place
 """
@@ -101,6 +102,73 @@ class Record:
         ok = sum(1 for r in results if r.outcome.stop_reason == "completed")
         print(f"recorded {ok}/{self.episodes} episodes into {self.out}")
         return 0 if ok == self.episodes else 1
+
+
+@dataclass
+class App:
+    """The browser app: record, review, curate and train from one page (the simulated rig by default)."""
+
+    port: int = 8080
+    """Port to serve on; when it is taken the next free one is used and printed."""
+    data: Path = Path("data")
+    """Data root: recordings/, datasets/ and runs/ live under it (created if missing)."""
+    host: str = "127.0.0.1"
+    """Interface to bind. Anything but loopback exposes the rig's controls to the network."""
+    rig: Path | None = None
+    """A rig TOML file naming the devices (default: the built-in simulated rig)."""
+    meshes: Path | None = None
+    """A folder with UFACTORY's xArm6 meshes (xarm_description) to draw the arm with; default: primitives."""
+    seed: int | None = None
+    """Seed of the simulated scenes; default: a fresh one."""
+    min_free_gb: float = 1.0
+    """Refuse to start a recording with less free disk than this."""
+
+    def run(self) -> int:
+        import signal
+        import threading
+
+        from collect.config import ConfigError, RigConfig, TargetTeleopConfig
+        from collect.devices import DeviceError
+        from collect.files import FolderLockedError
+        from collect.recorder.recorder import RecorderSettings
+        from web.app import App, AppOptions
+        from web.record import NotAllowed, app_rig
+
+        seed = self.seed if self.seed is not None else secrets.randbelow(2**31)
+        if self.host not in ("127.0.0.1", "localhost", "::1"):
+            print(
+                f"warning: serving on {self.host}: anyone who can reach this machine can drive the rig",
+                file=sys.stderr,
+            )
+        try:
+            rig = RigConfig.from_toml(self.rig) if self.rig is not None else app_rig(seed)
+            if not isinstance(rig.devices.get("teleop"), TargetTeleopConfig):
+                print("note: the rig's teleop input is not the app's target input: the gizmo is view-only")
+            options = AppOptions(
+                data=self.data,
+                host=self.host,
+                port=self.port,
+                rig=rig,
+                meshes=self.meshes,
+                settings=RecorderSettings(min_free_bytes=int(self.min_free_gb * 2**30)),
+            )
+            with App(options) as app:
+                print(
+                    f"vtam-studio is running at {app.url}  (data: {app.data.root}; Ctrl-C to quit)",
+                    flush=True,
+                )
+                stop = threading.Event()
+                signal.signal(signal.SIGTERM, lambda *_: stop.set())
+                try:
+                    while not stop.wait(0.5):
+                        pass
+                except KeyboardInterrupt:
+                    pass
+                print("stopping: an episode in progress is saved", flush=True)
+        except (ConfigError, DeviceError, FolderLockedError, NotAllowed, OSError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        return 0
 
 
 @dataclass
@@ -270,7 +338,8 @@ def train_main(args: list[str]) -> int:
 
 
 Command = (
-    Annotated[Record, tyro.conf.subcommand("record")]
+    Annotated[App, tyro.conf.subcommand("app")]
+    | Annotated[Record, tyro.conf.subcommand("record")]
     | Annotated[Convert, tyro.conf.subcommand("convert")]
     | Annotated[Episodes, tyro.conf.subcommand("episodes")]
     | Annotated[View, tyro.conf.subcommand("view")]
@@ -282,5 +351,5 @@ def main(argv: list[str] | None = None) -> None:
     args = sys.argv[1:] if argv is None else argv
     if args[:1] == ["train"]:
         sys.exit(train_main(args[1:]))
-    command: Record | Convert | Episodes | View = tyro.cli(Command, args=args, prog="vtam")  # type: ignore[assignment]
+    command: App | Record | Convert | Episodes | View = tyro.cli(Command, args=args, prog="vtam")  # type: ignore[assignment]
     sys.exit(command.run())

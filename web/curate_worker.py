@@ -202,15 +202,22 @@ class Worker:
         raise remote_exception(reply[1])
 
     def close(self) -> None:
-        """Stop the worker (it is started again by the next call)."""
-        with self._lock:
+        """Stop the worker (it is started again by the next call). A request still running (e.g. the warm-up's
+        lerobot import) is not waited for: the app is shutting down, and its edits are staged and swapped in whole."""
+        if not self._lock.acquire(timeout=1.0):
+            process = self._process
+            if process is not None and process.is_alive():
+                process.kill()  # the request's caller gets the worker's death as an error
+            return
+        try:
             if self._conn is not None:
                 with contextlib.suppress(OSError):
                     self._conn.send(None)
             if self._process is not None:
-                # idle (a request in progress holds the lock): nothing is lost if it has to be killed
                 self._process.join(timeout=1.0)
             self._reset()
+        finally:
+            self._lock.release()
 
     def _ensure(self) -> tuple[Connection, BaseProcess]:
         if self._process is None or self._conn is None or not self._process.is_alive():

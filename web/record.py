@@ -56,6 +56,7 @@ class Setup:
     reset_s: float = 0.0  # pause after an episode is kept or discarded, to reset the scene
     max_seconds: float = 300.0  # an episode stops by itself after this long
     autopilot: bool = False  # the sim's scripted operator drives during recording (sim rig only)
+    sound: bool = True  # a short tone in the page when a recording starts
 
     def __post_init__(self) -> None:
         check_name(self.recordings, what="recording set")

@@ -1,0 +1,70 @@
+"""Headless Chromium for the UI tests and benchmarks: Debian's chromium driven by Playwright.
+
+Playwright's own browser downloads cannot work here, so it drives /usr/bin/chromium with flags that keep it
+off the network, each time with a fresh profile.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+CHROMIUM = os.environ.get("VTAM_CHROMIUM", "/usr/bin/chromium")
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+ARTIFACTS = Path(
+    os.environ.get("VTAM_ARTIFACTS", Path(__file__).resolve().parents[1] / "build" / "test-artifacts")
+)
+
+
+@contextlib.contextmanager
+def chromium(*, width: int = 1440, height: int = 900) -> Iterator[Any]:
+    """A fresh persistent browser context (Playwright's BrowserContext)."""
+    from playwright.sync_api import sync_playwright
+
+    with tempfile.TemporaryDirectory(prefix="vtam-chromium-") as profile, sync_playwright() as p:
+        context = p.chromium.launch_persistent_context(
+            profile,
+            executable_path=CHROMIUM,
+            headless=True,
+            args=FLAGS,
+            viewport={"width": width, "height": height},
+        )
+        try:
+            yield context
+        finally:
+            context.close()
+
+
+def open_app(context: Any, url: str, *, timeout_s: float = 90.0) -> Any:
+    """A page on the app, once its controls are drawn (software WebGL makes the first frame slow)."""
+    page = context.new_page()
+    page.set_default_timeout(timeout_s * 1e3)
+    page.goto(url)
+    button(page, "Start").wait_for()
+    return page
+
+
+def button(page: Any, name: str) -> Any:
+    """The button whose label is exactly `name` (its icon adds no text)."""
+    return page.get_by_role("button", name=re.compile(rf"^\s*{re.escape(name)}\s*$"))
+
+
+def screenshot(page: Any, name: str) -> Path:
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    path = ARTIFACTS / f"{name}.png"
+    page.screenshot(path=str(path), timeout=120_000)
+    return path

@@ -1,0 +1,176 @@
+"""The app in a real headless Chromium: what an operator sees and clicks, against a real Viser server.
+
+Screenshots of every view are saved under build/test-artifacts/ (VTAM_ARTIFACTS overrides it).
+"""
+
+from __future__ import annotations
+
+import re
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from collect.recorder.episode import read_sidecar
+from collect.recorder.recorder import RecorderSettings
+from tests.browser import button, chromium, open_app, screenshot
+from web.app import App, AppOptions
+from web.record import Setup
+
+pytestmark = pytest.mark.timeout(1200)
+REC = re.compile(r"● REC \d\d:")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture(scope="module")
+def app(tmp_path_factory: pytest.TempPathFactory) -> Iterator[App]:
+    options = AppOptions(
+        data=tmp_path_factory.mktemp("app") / "data",
+        port=free_port(),
+        settings=RecorderSettings(min_free_bytes=1 << 20, planned_margin=0, reserve_bytes=1 << 20),
+        setup=Setup(countdown_s=0, operator="ada"),
+    )
+    with App(options) as running:
+        yield running
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    with chromium() as context:
+        yield context
+
+
+@pytest.fixture(scope="module")
+def page(app: App, browser: Any) -> Any:
+    return open_app(browser, app.url)
+
+
+def _text(page: Any, text: str | re.Pattern[str]) -> Any:
+    return page.get_by_text(text).filter(visible=True).first
+
+
+def choose(page: Any, current: str, option: str) -> None:
+    """Pick `option` in the dropdown now showing `current` (viser's inputs carry no label to find them by)."""
+    page.locator(f"input[value='{current}']").first.click()
+    page.locator(f"[role=option][value='{option}']").click()
+
+
+def test_record_an_episode_with_the_buttons(app: App, page: Any) -> None:
+    _text(page, "Ready to record").wait_for()
+    page.locator("img[src^='blob:']").first.wait_for()
+    screenshot(page, "record-idle")
+    button(page, "Start").click()
+    _text(page, REC).wait_for()
+    page.locator("audio[autoplay]").first.wait_for(state="attached")  # the start cue
+    time.sleep(3.5)  # long enough for the tiny trainer's windows (memory frames + a 9-frame future)
+    screenshot(page, "record-recording")
+    button(page, "Stop").click()
+    _text(page, "Review the episode").wait_for()
+    button(page, "Success").click()
+    _text(page, "label: success").wait_for()
+    screenshot(page, "record-review")
+    button(page, "Keep").click()
+    _text(page, "Ready to record").wait_for()
+    episodes = sorted((app.data.root / "recordings" / "demos").glob("*.mcap"))
+    assert len(episodes) == 1
+    sidecar = read_sidecar(episodes[0])
+    assert sidecar is not None and sidecar["outcome"]["success"] is True
+    assert sidecar["episode"]["operator"] == "ada"
+
+
+def test_curate_convert_and_train(app: App, page: Any) -> None:
+    """The episode just kept, found in Curate, converted with a progress bar, then a tiny training run."""
+    page.get_by_role("tab", name="Curate").click()
+    _text(page, "1 episodes").wait_for()
+    _text(page, "✓ success").wait_for()
+    screenshot(page, "curate-recordings")
+    button(page, "Convert").click()
+    _text(page, re.compile(r"^(done|failed|cancelled)")).wait_for(timeout=300_000)
+    (job,) = app.curation.conversions()
+    assert job["state"] == "done", job
+    stats = app.curation.stats("datasets", "demos")
+    assert stats["episodes"] >= 1 and stats["duration_s"] > 2.0
+    choose(page, "recordings/demos", "datasets/demos")  # the dataset is a new source now
+    _text(page, f"{stats['episodes']} episodes").wait_for()  # the dataset's statistics, not the recordings'
+    assert page.locator("input[value='datasets/demos']").first.is_visible()
+    screenshot(page, "curate-dataset")
+    page.get_by_role("tab", name="Train").click()
+    steps = page.locator("input[value='200']").first  # the Steps field (viser's inputs carry no label)
+    steps.fill("12")
+    page.keyboard.press("Tab")
+    button(page, "Start training").click()
+    _text(page, re.compile(r"step \d+/12")).wait_for(timeout=120_000)
+    screenshot(page, "train-running")
+    _text(page, re.compile(r"^finished · step 12/12")).wait_for(timeout=600_000)
+    (run,) = app.jobs.jobs()
+    assert run.status == "finished" and app.jobs.checkpoints(run.name)
+    screenshot(page, "train-finished")
+    page.get_by_role("tab", name="Record").click()
+
+
+def test_a_second_tab_watches_and_a_reload_shows_the_recording(app: App, page: Any, browser: Any) -> None:
+    page.get_by_role("tab", name="Record").click()
+    watcher = open_app(browser, app.url)
+    _text(watcher, "Watching").wait_for()
+    assert button(watcher, "Start").is_disabled()
+    button(page, "Start").click()
+    _text(watcher, REC).wait_for()  # the watcher sees the recording the other tab started
+    page.reload()
+    _text(page, REC).wait_for()  # the reloaded tab finds the recording still running ...
+    status = app.session.status()
+    assert status.state == "recording" and status.counts["front"] > 0  # ... which never stopped
+    screenshot(watcher, "record-watcher")
+    # the reloaded tab is a new client: it holds control only if the old connection had closed when it came
+    # up, otherwise it watches until the operator takes control
+    take = button(page, "Take control")
+    if take.is_visible():
+        take.click()
+    _text(page, "You have control").wait_for()
+    button(page, "Stop").click()
+    _text(page, "Review the episode").wait_for()
+    button(page, "Discard").click()
+    _text(page, "Ready to record").wait_for()
+    watcher.close()
+    assert app.session.status().state == "idle"
+
+
+def test_the_app_does_not_import_torch() -> None:
+    code = (
+        "import sys, web.app, web.curate, web.train; print('torch' in sys.modules, 'lerobot' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["False", "False"]
+
+
+def test_vtam_app_serves_on_loopback_and_prints_its_url(tmp_path: Path) -> None:
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "vtam", "app", "--port", str(port), "--data", str(tmp_path / "d")],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        deadline = time.monotonic() + 60
+        line = ""
+        while time.monotonic() < deadline and "running at" not in line:
+            line = proc.stdout.readline()
+        assert f"http://127.0.0.1:{port}" in line
+        with socket.create_connection(("127.0.0.1", port), timeout=5):
+            pass
+        assert (tmp_path / "d" / "recordings").is_dir()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=90)
+    assert proc.returncode == 0
