@@ -262,16 +262,25 @@ def _dataset_summaries(root: Path, *, deleted: bool) -> list[EpisodeSummary]:
 
 def _mcap_facts(path: Path) -> dict[str, Any]:
     """A sidecar-shaped dict from the MCAP itself (for an episode whose sidecar is missing)."""
+    from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
+    incomplete = (
+        f"{path} is incomplete (still being recorded, or cut short): if no recorder is writing it, repair "
+        f"it with `vtam record --recover {path}`"
+    )
     with path.open("rb") as f:
-        reader = make_reader(f)
-        summary = reader.get_summary()
+        try:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        except (
+            McapError,
+            EOFError,
+        ) as e:  # e.g. a file without its footer yet: garbage where the summary goes
+            raise ValueError(f"{incomplete} ({e})") from e
         if summary is None:
-            raise ValueError(
-                f"{path} is incomplete (no summary); repair it with `vtam record --recover {path}`"
-            )
-        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+            raise ValueError(incomplete)
     stats = summary.statistics
     topics = {c.id: c.topic for c in summary.channels.values()}
     per_topic = {

@@ -115,14 +115,10 @@ class RecordTab:
         with gui.add_folder("Episode"):
             self.start = gui.add_button("Start", color="green", icon=viser.Icon.PLAYER_RECORD, hint="Space")
             self.stop = gui.add_button("Stop", color="orange", icon=viser.Icon.PLAYER_STOP, hint="Space")
-            self.estop = gui.add_button(
-                "EMERGENCY STOP", color="red", icon=viser.Icon.ALERT_OCTAGON, hint="Esc"
-            )
             self.resume = gui.add_button("Release emergency stop", visible=False)
             self.progress = gui.add_progress_bar(0.0, visible=False, animated=True)
         self.start.on_click(lambda _: run(lambda: self.session.start(self.id)))
         self.stop.on_click(lambda _: run(lambda: self.session.stop(self.id)))
-        self.estop.on_click(lambda _: self.session.emergency_stop(self.id))
         self.resume.on_click(lambda _: run(lambda: self.session.resume(self.id)))
 
         with gui.add_folder("Review", visible=False) as self.review_folder:
@@ -145,7 +141,14 @@ class RecordTab:
         self.scrub.on_update(lambda _: run(lambda: self._show_recorded(self.scrub.value)))
         self.play.on_click(lambda _: self._play())
 
-        with live:
+        with (
+            live
+        ):  # the panel beside the scene, whatever tab is open: the stop and the rig's health stay in view
+            self.estop = gui.add_button(
+                "EMERGENCY STOP", color="red", icon=viser.Icon.ALERT_OCTAGON, hint="Esc (any view)"
+            )
+            self.live_status = gui.add_markdown("")
+            self.estop.on_click(lambda _: self.session.emergency_stop(self.id))
             images = {
                 name: gui.add_image(np.zeros((48, 64, 3), np.uint8), label=name, format="jpeg")
                 for name in CAMERAS
@@ -315,6 +318,16 @@ class RecordTab:
             for button in (self.success, self.failure, self.keep, self.discard):
                 button.disabled = not mine
         self._refresh_review(status)
+        bad = [h.name for h in status.health if not h.ok]
+        health = (
+            "devices ok"
+            if not bad and not status.errors
+            else "**check: " + ", ".join(bad + list(status.errors)) + "**"
+        )
+        rec = f"● REC {_clock(status.elapsed_s)}" if state == "recording" else state
+        live = f"{'**EMERGENCY STOP** · ' if status.estopped else ''}{rec} · {health}"
+        if self._cache.changed("live", live):
+            self.live_status.content = live
         if self._cache.changed("episode", status.episode) and status.episode and status.setup.sound:
             self.sound.content = f'<audio autoplay src="{BEEP}" data-episode="{status.episode}"></audio>'
         if state == "countdown" and status.setup.countdown_s > 0:
