@@ -130,6 +130,7 @@ def test_a_second_tab_watches_and_a_reload_shows_the_recording(app: App, page: A
     status = app.session.status()
     assert status.state == "recording" and status.counts["front"] > 0  # ... which never stopped
     screenshot(watcher, "record-watcher")
+    watcher.close()  # two pages rendering WebGL in software starve each other on this machine
     # the reloaded tab is a new client: it holds control only if the old connection had closed when it came
     # up, otherwise it watches until the operator takes control
     take = button(page, "Take control")
@@ -140,7 +141,6 @@ def test_a_second_tab_watches_and_a_reload_shows_the_recording(app: App, page: A
     _text(page, "Review the episode").wait_for()
     button(page, "Discard").click()
     _text(page, "Ready to record").wait_for()
-    watcher.close()
     assert app.session.status().state == "idle"
 
 
