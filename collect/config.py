@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
@@ -40,6 +41,14 @@ class BuildContext:
     def __init__(self, *, seed: int) -> None:
         self.seed = seed
         self._world: SimWorld | None = None
+        self._shared: dict[str, Any] = {}
+
+    def shared(self, key: str, factory: Callable[[], Any]) -> Any:
+        """One object per key for every device of this rig that asks (e.g. the arm and the gripper share
+        one controller connection, keyed by its IP)."""
+        if key not in self._shared:
+            self._shared[key] = factory()
+        return self._shared[key]
 
     def sim_world(self) -> SimWorld:
         if self._world is None:
@@ -156,6 +165,7 @@ DeviceConfig = (
     | SimGripperConfig
     | ScriptedTeleopConfig
     | TargetTeleopConfig
+    # real devices, each beside its driver in collect/drivers/ (one line each)
 )
 
 DEVICE_TYPES: dict[str, type[DeviceConfig]] = {
@@ -167,6 +177,7 @@ DEVICE_TYPES: dict[str, type[DeviceConfig]] = {
         SimGripperConfig,
         ScriptedTeleopConfig,
         TargetTeleopConfig,
+        # real devices, each beside its driver in collect/drivers/ (one line each)
     )
 }
 
