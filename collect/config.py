@@ -26,6 +26,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from collect.devices import ROLES, Device, Role
+from collect.drivers.gelsight import GelSightMiniConfig
+from collect.drivers.realsense import RealSenseConfig
+from collect.drivers.spacemouse import SpaceMouseConfig
+from collect.drivers.xarm import XArm6Config, XArmGripperConfig
+from collect.free_drive import FreeDriveTeleopConfig
 
 if TYPE_CHECKING:
     from collect.sim.world import SimWorld
@@ -166,6 +171,12 @@ DeviceConfig = (
     | ScriptedTeleopConfig
     | TargetTeleopConfig
     # real devices, each beside its driver in collect/drivers/ (one line each)
+    | XArm6Config
+    | XArmGripperConfig
+    | FreeDriveTeleopConfig
+    | RealSenseConfig
+    | SpaceMouseConfig
+    | GelSightMiniConfig
 )
 
 DEVICE_TYPES: dict[str, type[DeviceConfig]] = {
@@ -178,6 +189,12 @@ DEVICE_TYPES: dict[str, type[DeviceConfig]] = {
         ScriptedTeleopConfig,
         TargetTeleopConfig,
         # real devices, each beside its driver in collect/drivers/ (one line each)
+        XArm6Config,
+        XArmGripperConfig,
+        FreeDriveTeleopConfig,
+        RealSenseConfig,
+        SpaceMouseConfig,
+        GelSightMiniConfig,
     )
 }
 
@@ -290,10 +307,14 @@ def _device_from_table(table: dict[str, Any], *, key: str, source: str) -> Devic
             raise ConfigError(
                 f"{source}: {key}.{name}: unknown option for a {type_name}; allowed: {', '.join(fields)}"
             )
-        default = getattr(cls(), name)
+        # the field's declared default, not an instance's: a config may refuse its defaults (an empty xArm ip)
+        default: Any = fields[name].default
         if isinstance(default, bool) != isinstance(value, bool) or not isinstance(value, type(default) | int):
             raise ConfigError(
                 f"{source}: {key}.{name} = {value!r}: expected a {type(default).__name__} like {default!r}"
             )
         kwargs[name] = type(default)(value)
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ConfigError as e:
+        raise ConfigError(f"{source}: {key}: {e}") from e

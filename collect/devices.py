@@ -95,6 +95,86 @@ class TeleopCommand:
 Sample = Frame | ArmState | GripperState | TeleopCommand
 
 
+@dataclass(frozen=True, slots=True)
+class CameraExtrinsics:
+    """Where a camera sits: the pose of its optical frame (x right, y down, z forward) in `parent_frame`."""
+
+    parent_frame: str  # a frame of the episode's /tf tree: "world", "link_base" (fixed camera), "tcp" (wrist)
+    translation: tuple[float, float, float]  # m, the optical centre in the parent frame
+    rotation_xyzw: tuple[float, float, float, float]  # unit quaternion of the optical frame in the parent
+
+    @classmethod
+    def from_matrix(cls, parent_frame: str, pose: np.ndarray) -> CameraExtrinsics:
+        """From a 4x4 camera-in-parent transform."""
+        from collect.geometry import matrix_to_quat_xyzw
+
+        t = np.asarray(pose, dtype=float)
+        x, y, z = (float(v) for v in t[:3, 3])
+        qx, qy, qz, qw = (float(v) for v in matrix_to_quat_xyzw(t[:3, :3]))
+        return cls(parent_frame, (x, y, z), (qx, qy, qz, qw))
+
+    def matrix(self) -> np.ndarray:
+        """The 4x4 camera-in-parent transform."""
+        from collect.geometry import quat_xyzw_to_matrix, transform
+
+        return transform(quat_xyzw_to_matrix(np.asarray(self.rotation_xyzw)), self.translation)
+
+
+@dataclass(frozen=True, slots=True)
+class CameraCalibration:
+    """Intrinsics of a colour stream (as the SDK reports them) and, when measured, its pose on the rig.
+
+    The fields follow `foxglove.CameraCalibration` / ROS CameraInfo, which the recorder writes once per episode
+    on `/<stream>/calibration` (and the pose, if known, as a transform on `/<stream>/extrinsics`).
+    """
+
+    width: int  # pixels, of the image the calibration belongs to
+    height: int
+    K: tuple[float, ...]  # 3x3 row-major camera matrix: fx 0 cx / 0 fy cy / 0 0 1
+    D: tuple[float, ...]  # distortion coefficients, in the order `distortion_model` defines
+    distortion_model: str  # "plumb_bob" (k1 k2 p1 p2 k3), "rational_polynomial" or "kannala_brandt"
+    frame_id: str  # the optical frame's name, the image stream's name (e.g. "front")
+    extrinsics: CameraExtrinsics | None = None  # None: the camera's pose on the rig is not calibrated
+    vendor_model: str = ""  # the SDK's own name for the model, e.g. RealSense "inverse_brown_conrady"
+
+    @classmethod
+    def pinhole(
+        cls,
+        *,
+        width: int,
+        height: int,
+        fx: float,
+        fy: float,
+        cx: float,
+        cy: float,
+        frame_id: str,
+        D: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0),
+        distortion_model: str = "plumb_bob",
+        extrinsics: CameraExtrinsics | None = None,
+        vendor_model: str = "",
+    ) -> CameraCalibration:
+        K = (float(fx), 0.0, float(cx), 0.0, float(fy), float(cy), 0.0, 0.0, 1.0)
+        return cls(
+            width, height, K, tuple(float(d) for d in D), distortion_model, frame_id, extrinsics, vendor_model
+        )
+
+    @property
+    def fx(self) -> float:
+        return self.K[0]
+
+    @property
+    def fy(self) -> float:
+        return self.K[4]
+
+    @property
+    def cx(self) -> float:
+        return self.K[2]
+
+    @property
+    def cy(self) -> float:
+        return self.K[5]
+
+
 @runtime_checkable
 class Device(Protocol):
     """Lifecycle shared by every driver; use it through `with` (see `collect.rig.Rig`)."""
@@ -108,6 +188,13 @@ class Device(Protocol):
     def open(self) -> None: ...
 
     def close(self) -> None: ...
+
+
+@runtime_checkable
+class Calibrated(Protocol):
+    """Cameras that know their intrinsics (after `open()`; None before, or when the SDK has none)."""
+
+    def calibration(self) -> CameraCalibration | None: ...
 
 
 @runtime_checkable
@@ -165,3 +252,22 @@ class TeleopInput(Device, Protocol):
     def next_command(self, arm: ArmState, gripper: GripperState | None, now_ns: int) -> TeleopCommand | None:
         """The target for this control tick given the measured state; None holds the current target."""
         ...
+
+
+@runtime_checkable
+class Noted(Protocol):
+    """Devices with something the operator should know while they stream (a setting the driver refused, a rate
+    far from nominal, a reconnection): plain sentences that say what to do; empty when all is well."""
+
+    def notes(self) -> list[str]: ...
+
+
+def device_notes(devices: dict[Role, Device]) -> dict[str, list[str]]:
+    """Every device's current notes, by role (roles without notes are left out)."""
+    out: dict[str, list[str]] = {}
+    for role, device in devices.items():
+        if isinstance(device, Noted):
+            notes = device.notes()
+            if notes:
+                out[role] = notes
+    return out

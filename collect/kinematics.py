@@ -426,3 +426,97 @@ def _as_point(p: np.ndarray) -> tuple[float, float, float]:
 
 
 DEFAULT_WORKSPACE = Workspace()
+
+
+# ----------------------------------------------------------------------------------------------------------
+# per-command limits, shared by the simulated and the real arm drivers
+
+# The final checks allow for the IK's own tolerance (its answer may sit ~10 um from the clamped target).
+_STEP_SLACK_M = 2e-5
+_WORKSPACE_SLACK_M = 1e-4
+
+
+def clamp_tcp_step(
+    current: np.ndarray,
+    target: np.ndarray,
+    *,
+    max_step_m: float | None,
+    workspace: Workspace | None = None,
+) -> np.ndarray:
+    """The TCP position (3,) to command toward `target` from the measured `current` (both m, base frame).
+
+    `target` is clamped into `workspace` (DEFAULT_WORKSPACE when None), then the step from `current` is cut to
+    `max_step_m` (None: uncut). The step limit always holds. From inside the workspace the result stays inside:
+    where the straight step would cut through the keep-out around the base column, the nearest workspace point
+    within reach is taken, or `current` (hold) if there is none. From outside (the operator moved the arm there
+    by hand) the arm heads straight back toward the workspace.
+    """
+    space = DEFAULT_WORKSPACE if workspace is None else workspace
+    here = np.asarray(current, dtype=float).reshape(3)
+    goal = space.clamp(np.asarray(target, dtype=float).reshape(3))
+    step = goal - here
+    norm = float(np.linalg.norm(step))
+    if max_step_m is not None and norm > max_step_m:
+        goal = here + step * (max_step_m / norm)
+    if space.contains(goal) or not space.contains(here):
+        return goal
+    inside = space.clamp(goal)
+    if max_step_m is None or float(np.linalg.norm(inside - here)) <= max_step_m:
+        return inside
+    return here.copy()
+
+
+def _distance_outside(workspace: Workspace, p: np.ndarray) -> float:
+    return float(np.linalg.norm(p - workspace.clamp(p)))
+
+
+def limit_joint_step(
+    current: np.ndarray,
+    target: np.ndarray,
+    *,
+    max_joint_step_rad: float | None = None,
+    max_step_m: float | None = None,
+    workspace: Workspace | None = DEFAULT_WORKSPACE,
+) -> np.ndarray:
+    """The joint target (6,) to command toward `target` from the measured `current` joints (rad).
+
+    `target` is clipped to JOINT_LIMITS, then the whole step is scaled down (all joints together, so the arm stays
+    on the straight joint-space line) until no joint moves more than `max_joint_step_rad`, the TCP moves no more
+    than `max_step_m`, and the TCP stays inside `workspace` (when the arm is already outside: gets no farther
+    out). None disables a limit. With every limit met this is the clipped target itself; with none of the step
+    allowed it is `current`. Both arm drivers call this last, just before sending, so the simulated and the
+    real arm refuse the same things.
+    """
+    lower, upper = JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1]
+    here = np.asarray(current, dtype=float).reshape(6)
+    goal = np.clip(np.asarray(target, dtype=float).reshape(6), lower, upper)
+    delta = goal - here
+    scale = 1.0
+    if max_joint_step_rad is not None:
+        biggest = float(np.max(np.abs(delta)))
+        if biggest > max_joint_step_rad:
+            scale = max_joint_step_rad / biggest
+    if max_step_m is not None or workspace is not None:
+        p_here = tcp_pose(here)[:3, 3]
+        out_here = 0.0 if workspace is None else _distance_outside(workspace, p_here)
+
+        def allowed(s: float, slack: float) -> bool:
+            p = tcp_pose(here + s * delta)[:3, 3]
+            if (
+                max_step_m is not None
+                and float(np.linalg.norm(p - p_here)) > max_step_m + slack * _STEP_SLACK_M
+            ):
+                return False
+            return (
+                workspace is None or _distance_outside(workspace, p) <= out_here + slack * _WORKSPACE_SLACK_M
+            )
+
+        if not allowed(scale, 1.0):
+            # bisect for the largest fraction meeting the limits exactly: at one command's scale the TCP path is
+            # nearly straight, so the allowed fractions form an interval from 0
+            low, high = 0.0, scale
+            for _ in range(20):
+                mid = 0.5 * (low + high)
+                low, high = (mid, high) if allowed(mid, 0.0) else (low, mid)
+            scale = low
+    return goal if scale == 1.0 else here + scale * delta

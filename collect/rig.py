@@ -3,7 +3,8 @@
 Samples fan out to subscribers (the recorder's `sink`, the app's live views) from the device threads;
 subscribers must return at once. The latest sample of every stream is kept for whoever polls. Errors are kept
 per device in plain words; a device that fails is retried, and the arm is stopped if the teleop loop cannot
-run. Use it as a context manager:
+run or the arm reports a fault (`Faulted`: releasing the stop is what re-enables it). Devices that drive the arm
+(`ArmBound`, the free-drive input) are bound to it once everything is open. Use it as a context manager:
 
     with Rig(RigConfig()) as rig, Recorder(rig.streams()) as rec:
         rig.subscribe(rec.sink)
@@ -24,6 +25,8 @@ from collect.config import RigConfig
 from collect.devices import (
     Arm,
     ArmState,
+    Calibrated,
+    CameraCalibration,
     Device,
     DeviceError,
     Gripper,
@@ -51,6 +54,33 @@ class Holdable(Protocol):
     def hold(self) -> None: ...
 
 
+@runtime_checkable
+class GripperInput(Protocol):
+    """Teleop inputs whose gripper target is set from a separate control (the app's slider and keys)."""
+
+    def set_gripper(self, value: float) -> None: ...
+
+
+@runtime_checkable
+class ArmBound(Protocol):
+    """Devices that work through the rig's arm (the free-drive input switches it to free drive). The rig binds
+    them to its arm once every device is open; they release the arm in their own `close()`."""
+
+    def bind(self, arm: Arm) -> None: ...
+
+
+@runtime_checkable
+class Faulted(Protocol):
+    """Devices that keep streaming while they cannot do their job (an arm controller error, a lost link).
+
+    `fault()` says what is wrong and what to do, or None. A faulted arm refuses motion commands until
+    `resume()`, so the rig engages its emergency stop: the operator sees the fault, clears its cause and
+    releases the stop, which is what re-enables the arm.
+    """
+
+    def fault(self) -> str | None: ...
+
+
 class Rig:
     def __init__(self, config: RigConfig | None = None, *, control_hz: float = 30.0) -> None:
         self.config = config or RigConfig()
@@ -76,6 +106,12 @@ class Rig:
                 except Exception as e:
                     raise DeviceError(f"{role} device {device.name} failed to open: {e}") from e
                 self._stack.callback(device.close)
+            arm = self.devices.get("arm")
+            for role, device in self.devices.items():
+                if isinstance(device, ArmBound):
+                    if not isinstance(arm, Arm):
+                        raise DeviceError(f"{role} device {device.name} drives the arm; the rig has none")
+                    device.bind(arm)
             self._stack.callback(self._join)
             for role, device in self.devices.items():
                 if hasattr(device, "read"):
@@ -108,6 +144,17 @@ class Rig:
     # ---- data out -----------------------------------------------------------------------------------------
     def streams(self) -> list[StreamInfo]:
         return [s for d in self.devices.values() for s in d.streams()]
+
+    def calibrations(self) -> dict[str, CameraCalibration]:
+        """The intrinsics (and measured pose) of every opened camera that knows them, by its stream name; the
+        recorder writes them into each episode."""
+        out: dict[str, CameraCalibration] = {}
+        for device in self.devices.values():
+            if isinstance(device, Calibrated):
+                calibration = device.calibration()
+                if calibration is not None:
+                    out[device.streams()[0].name] = calibration
+        return out
 
     def subscribe(self, subscriber: Subscriber) -> None:
         self._subscribers.append(subscriber)
@@ -157,6 +204,7 @@ class Rig:
     # ---- threads ------------------------------------------------------------------------------------------
     def _read_loop(self, role: Role, device: Any) -> None:
         name = device.streams()[0].name
+        faulted = isinstance(device, Faulted)
         backoff = 0.1
         while not self._stop.is_set():
             try:
@@ -165,12 +213,25 @@ class Rig:
                 if self._stop.is_set():
                     return
                 self.errors[role] = str(e) if isinstance(e, DeviceError) else f"{device.name} failed: {e!r}"
+                if faulted:
+                    self._on_fault(role, device.fault())
                 time.sleep(backoff)
                 backoff = min(2.0, backoff * 2)
                 continue
             backoff = 0.1
-            self.errors.pop(role, None)
+            fault = device.fault() if faulted else None
+            if fault is None:
+                self.errors.pop(role, None)
+            else:
+                self.errors[role] = fault
+                self._on_fault(role, fault)
             self._publish(name, sample)
+
+    def _on_fault(self, role: Role, fault: str | None) -> None:
+        # a faulted arm takes commands again only through resume(): the emergency stop is how the operator
+        # gets there (and it keeps the teleop from streaming at an arm that refuses)
+        if fault is not None and role == "arm" and not self.stopped:
+            self.emergency_stop()
 
     def _control_loop(self) -> None:
         teleop: TeleopInput = self.devices["teleop"]  # type: ignore[assignment]

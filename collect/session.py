@@ -17,7 +17,7 @@ from typing import Protocol, runtime_checkable
 from collect import __version__
 from collect.clock import now_ns
 from collect.config import RigConfig
-from collect.devices import DeviceError, Frame
+from collect.devices import DeviceError, Frame, device_notes
 from collect.files import folder_lock, write_json_atomic
 from collect.recorder.episode import (
     EpisodeInfo,
@@ -29,6 +29,7 @@ from collect.recorder.episode import (
 from collect.recorder.recorder import EpisodeResult, Recorder, RecorderSettings
 from collect.recorder.recover import RecoveryError, RecoveryReport, is_complete, recover
 from collect.rig import Rig
+from collect.tactile_reference import SessionReferences
 
 
 @runtime_checkable
@@ -48,7 +49,7 @@ class SessionPlan:
     operator: str = field(default_factory=getpass.getuser)
     seed: int = 0
     reset_seconds: float = 0.0
-    calibrate_tactile: bool = False  # store each episode's first tactile frame as its no-contact reference
+    calibrate_tactile: bool = False  # capture the no-contact tactile reference first, for every episode
     extra: dict[str, str] = field(default_factory=dict)
 
 
@@ -114,6 +115,7 @@ def _record(
     with Rig(rig_config) as rig, Recorder(rig.streams(), settings) as recorder:
         rig.subscribe(recorder.sink)
         wait_until_live(rig)
+        references = _session_references(plan, rig, log)
         judge = next((d for d in rig.devices.values() if isinstance(d, GroundTruth)), None)
         for index in range(plan.episodes):
             rig.start_episode(index, seed=plan.seed * 100_003 + index)
@@ -129,35 +131,62 @@ def _record(
                 start_time_ns=start,
                 extra={"kind": "demo", "index": str(index), "seed": str(plan.seed), **plan.extra},
             )
-            recorder.start(path, info, planned_seconds=plan.seconds)
-            if plan.calibrate_tactile:
-                _store_tactile_reference(rig, recorder)
+            info.extra.update(references.episode_extra())
+            recorder.start(path, info, planned_seconds=plan.seconds, calibrations=rig.calibrations())
+            missing = references.write_into(recorder)
+            if plan.calibrate_tactile and missing:  # no session reference could be taken: the old way
+                _store_tactile_reference(rig, recorder, missing)
             log(f"[{index + 1}/{plan.episodes}] recording {path.name} for {plan.seconds:g} s")
-            reason = "completed"
+            reason, notes = "completed", ""
             try:
                 deadline = time.monotonic() + plan.seconds
                 while time.monotonic() < deadline and recorder.failure is None:
                     time.sleep(min(0.05, max(0.0, deadline - time.monotonic())))
+                    silent = silent_streams(rig)
+                    if silent:  # a device unplugged or stalled: keep what was recorded, marked
+                        reason, notes = "device_error", silence_note(rig, silent)
+                        break
             except KeyboardInterrupt:
                 reason = "interrupted"
             success = judge.succeeded() if judge is not None else None
-            result = recorder.stop(Outcome(success=success, stop_reason=reason))
+            result = recorder.stop(Outcome(success=success, stop_reason=reason, notes=notes))
             results.append(result)
-            log(_episode_summary(result, rig.errors))
+            log(_episode_summary(result, rig.errors, device_notes(rig.devices)))
             if reason == "interrupted":
                 raise KeyboardInterrupt
-            if result.outcome.stop_reason in ("disk_full", "write_error"):
+            if result.outcome.stop_reason in ("disk_full", "write_error", "device_error"):
                 log("stopping the session: " + result.outcome.notes.splitlines()[-1])
                 break
             if plan.reset_seconds > 0 and index + 1 < plan.episodes:
                 time.sleep(plan.reset_seconds)
 
 
-def _store_tactile_reference(rig: Rig, recorder: Recorder) -> None:
+def _session_references(plan: SessionPlan, rig: Rig, log: Callable[[str], None]) -> SessionReferences:
+    """The recording set's no-contact tactile references: captured now with `calibrate_tactile` (nothing may
+    touch the gel), else the ones stored with the set (if they fit this rig's devices); warnings are logged."""
+    references = SessionReferences(plan.out, rig)
+    if plan.calibrate_tactile and references.streams:
+        try:
+            for reference in references.capture(timeout_s=2.0):
+                log(
+                    f"captured the {reference.stream} no-contact reference on {reference.device}; "
+                    "every episode of this session carries it"
+                )
+        except (DeviceError, OSError, ValueError) as e:
+            log(f"warning: {e}; each episode stores its first tactile frame instead")
+    else:
+        for name, reference in references.usable().items():
+            log(f"using the {name} reference stored with {plan.out}, {reference.describe()}")
+    for problem in references.problems():
+        log(f"warning: {problem}")
+    return references
+
+
+def _store_tactile_reference(rig: Rig, recorder: Recorder, streams: list[str]) -> None:
     """The first tactile frame after the episode starts, stored as the calibration reference (the scene was
     just reset, the gripper is open: nothing touches the gel)."""
     for stream in rig.streams():
-        if stream.kind != "tactile":
+        if stream.name not in streams:
             continue
         first = rig.latest(stream.name)
         deadline = time.monotonic() + 1.0
@@ -167,6 +196,30 @@ def _store_tactile_reference(rig: Rig, recorder: Recorder) -> None:
                 recorder.write_reference(stream.name, sample)
                 break
             time.sleep(0.005)
+
+
+SILENT_STREAM_S = 2.0  # a stream silent this long during a recording stops the episode (kept, marked)
+
+
+def silent_streams(rig: Rig, timeout_s: float = SILENT_STREAM_S) -> list[str]:
+    """The streams (teleop aside) whose newest sample was received more than `timeout_s` ago, or never."""
+    now = now_ns()
+    silent = []
+    for stream in rig.streams():
+        if stream.kind == "teleop":
+            continue
+        sample = rig.latest(stream.name)
+        if sample is None or (now - sample.stamp.receive_ns) / 1e9 > timeout_s:
+            silent.append(stream.name)
+    return silent
+
+
+def silence_note(rig: Rig, silent: list[str], *, who: str = "recorder") -> str:
+    """Why an episode stopped early on silent streams, with each device's own error when it has one."""
+    details = "; ".join(f"{role}: {err}" for role, err in rig.errors.items())
+    return f"[{who}] no data from {', '.join(silent)} for {SILENT_STREAM_S:g} s" + (
+        f" ({details})" if details else ""
+    )
 
 
 def wait_until_live(rig: Rig, timeout_s: float = 10.0) -> None:
@@ -184,7 +237,9 @@ def wait_until_live(rig: Rig, timeout_s: float = 10.0) -> None:
     )
 
 
-def _episode_summary(result: EpisodeResult, errors: dict[str, str]) -> str:
+def _episode_summary(
+    result: EpisodeResult, errors: dict[str, str], notes: dict[str, list[str]] | None = None
+) -> str:
     label = {None: "unlabelled", True: "success", False: "failure"}[result.outcome.success]
     lines = [
         f"saved {result.path.name}: {result.duration_s:.1f} s, {result.messages} messages, "
@@ -194,4 +249,5 @@ def _episode_summary(result: EpisodeResult, errors: dict[str, str]) -> str:
     if result.outcome.stop_reason != "completed":
         lines.append(f"stopped: {result.outcome.stop_reason}. {result.outcome.notes}")
     lines += [f"device {role}: {err}" for role, err in errors.items()]
+    lines += [f"note {role}: {note}" for role, texts in (notes or {}).items() for note in texts]
     return "\n".join(lines)

@@ -4,6 +4,9 @@ The command moves toward the target at a bounded speed, so a target dragged far 
 never becomes one large step; the arm driver clamps again to its workspace and per-step limit. On the
 simulated rig the scripted operator can take over ("autopilot"), which is how demos are recorded hands-free
 and how the sim knows whether the task succeeded.
+
+The bounded-step helpers (`step_toward`, `rotate_toward`, `axis_angle_matrix`) are shared with the other
+teleop inputs that integrate a target, e.g. the SpaceMouse (collect/drivers/spacemouse.py).
 """
 
 from __future__ import annotations
@@ -23,7 +26,25 @@ if TYPE_CHECKING:
 GRIPPER_RANGE = (0.0, 850.0)  # xArm gripper units: 0 closed, 850 open
 
 
-def _rotation_step(current: np.ndarray, target: np.ndarray, max_angle: float) -> np.ndarray:
+def step_toward(current: np.ndarray, target: np.ndarray, max_step: float) -> np.ndarray:
+    """Move `current` (3,) toward `target` by at most `max_step` (a straight line; `target` when nearer)."""
+    step = target - current
+    dist = float(np.linalg.norm(step))
+    return target.copy() if dist <= max_step else current + step * (max_step / dist)
+
+
+def axis_angle_matrix(rotation_vector: np.ndarray) -> np.ndarray:
+    """Rotation (3x3) by |v| rad about the axis v / |v| (Rodrigues); the identity for a zero vector."""
+    v = np.asarray(rotation_vector, dtype=float).reshape(3)
+    angle = float(np.linalg.norm(v))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = v / angle
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * (kx @ kx)
+
+
+def rotate_toward(current: np.ndarray, target: np.ndarray, max_angle: float) -> np.ndarray:
     """Rotate `current` toward `target` by at most `max_angle` rad (about the axis of their difference)."""
     delta = target @ current.T
     angle = float(np.arccos(np.clip((np.trace(delta) - 1.0) / 2.0, -1.0, 1.0)))
@@ -33,10 +54,7 @@ def _rotation_step(current: np.ndarray, target: np.ndarray, max_angle: float) ->
     norm = float(np.linalg.norm(axis))
     if norm < 1e-9:  # a half turn: no unique axis, keep the current orientation rather than guess
         return current.copy()
-    k = axis / norm
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    step = np.eye(3) + np.sin(max_angle) * kx + (1 - np.cos(max_angle)) * (kx @ kx)
-    return step @ current
+    return axis_angle_matrix(axis * (max_angle / norm)) @ current
 
 
 class TargetTeleop:
@@ -155,13 +173,8 @@ class TargetTeleop:
                 self._command_p, self._command_r = arm.tcp_position.copy(), arm.tcp_rotation.copy()
             target_p = self._target_p if self._target_p is not None else self._command_p
             target_r = self._target_r if self._target_r is not None else self._command_r
-            step = target_p - self._command_p
-            dist = float(np.linalg.norm(step))
-            max_step = self.config.max_speed_m_s * dt
-            self._command_p = (
-                target_p.copy() if dist <= max_step else self._command_p + step * (max_step / dist)
-            )
-            self._command_r = _rotation_step(self._command_r, target_r, self.config.max_rot_speed_rad_s * dt)
+            self._command_p = step_toward(self._command_p, target_p, self.config.max_speed_m_s * dt)
+            self._command_r = rotate_toward(self._command_r, target_r, self.config.max_rot_speed_rad_s * dt)
             gripper_target = self._gripper
             p, r = self._command_p.copy(), self._command_r.copy()
         return TeleopCommand(

@@ -2,23 +2,31 @@
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from collect.config import TargetTeleopConfig
-from collect.devices import ArmState, Stamp
+from collect.config import SimCameraConfig, TargetTeleopConfig
+from collect.devices import ArmState, Frame, Stamp
 from collect.kinematics import DEFAULT_WORKSPACE
 from collect.recorder.episode import read_sidecar
 from collect.recorder.recorder import RecorderSettings
 from collect.session import wait_until_live
+from collect.sim.state import TactileContact
+from collect.sim.tactile import GelSightRenderer
+from collect.tactile_reference import load_reference, reference_paths
 from collect.teleop import TargetTeleop
 from dataset.episode import read_episode
+from dataset.virtual_force import Estimator
+from tests.fakes.v4l2 import FakeV4L2
+from web.live import ForceTracker
 from web.paths import DataRoot, PathError
-from web.record import NotAllowed, RecordSession, Setup, app_rig
+from web.record import NotAllowed, RecordSession, ReferenceStatus, Setup, app_rig
 
 SETTINGS = RecorderSettings(min_free_bytes=1 << 20, planned_margin=0, reserve_bytes=1 << 20)
 
@@ -169,6 +177,129 @@ def test_autopilot_records_a_successful_demo(session: RecordSession) -> None:
     assert review is not None and review.sim_success is True and review.success is True
     with pytest.raises(NotAllowed, match="watching"):
         session.set_target("b", np.zeros(3))
+
+
+# ---- the no-contact tactile reference, per recording set ------------------------------------------------------
+
+
+def test_capturing_the_tactile_reference_obeys_control_and_state(session: RecordSession) -> None:
+    assert session.claim("a")
+    none = session.status().tactile_reference
+    assert none is not None and none.captured_ns is None and "none for this recording set" in none.text
+    with pytest.raises(NotAllowed, match="watching"):
+        session.capture_tactile_reference("b")
+    session.start("a")
+    with pytest.raises(NotAllowed, match="recording"):
+        session.capture_tactile_reference("a")
+    session.stop("a")
+    with pytest.raises(NotAllowed, match="review"):
+        session.capture_tactile_reference("a")
+    session.discard("a")
+
+    (taken,) = session.capture_tactile_reference("a")
+    folder = session.data.resolve("recordings", "demos")
+    stored = load_reference(folder, "tactile")
+    assert stored is not None and stored.device == taken.device == "sim-tactile"
+    np.testing.assert_array_equal(stored.rgb, taken.rgb)
+    status = session.status()
+    ref = status.tactile_reference
+    assert ref is not None and ref.captured_ns == taken.captured_ns and ref.text.startswith("taken")
+    assert not ref.problems and "tactile reference captured" in status.message
+    current = session.tactile_reference()
+    assert current is not None and current.captured_ns == taken.captured_ns
+
+    session.start("a")  # every episode from now on carries it
+    time.sleep(0.5)
+    session.stop("a")
+    episode = read_episode(session.keep("a"))
+    assert episode.tactile_reference is not None
+    np.testing.assert_array_equal(episode.tactile_reference, taken.rgb)
+    assert "session reference" in episode.metadata["episode"]["extra.tactile_reference"]
+
+    session.configure("a", recordings="other")  # another set has its own (none yet) ...
+    other = session.status().tactile_reference
+    assert other is not None and other.captured_ns is None and session.tactile_reference() is None
+    session.configure("a", recordings="demos")  # ... and coming back finds this one again
+    back = session.status().tactile_reference
+    assert back is not None and back.captured_ns == taken.captured_ns
+
+
+def test_a_stale_or_foreign_reference_is_flagged(session: RecordSession) -> None:
+    session.claim("a")
+    session.capture_tactile_reference("a")
+    _, meta = reference_paths(session.data.resolve("recordings", "demos"), "tactile")
+    record = json.loads(meta.read_text())
+
+    def reload(**changes: object) -> ReferenceStatus:
+        meta.write_text(json.dumps({**record, **changes}))
+        session.configure("a", recordings="other")
+        session.configure("a", recordings="demos")
+        status = session.status().tactile_reference
+        assert status is not None
+        return status
+
+    stale = reload(captured_ns=record["captured_ns"] - int(6 * 3600e9))
+    assert stale.captured_ns is not None and stale.text.startswith("taken 6.0 h ago")  # still used ...
+    assert any("6.0 h old" in p and "capture a new one" in p for p in stale.problems)  # ... with a warning
+    foreign = reload(device="usb-Arducam_GelSight_Mini_R0B_2BLN-5BR1_2BLN5BR1-video-index0")
+    assert foreign.captured_ns is None and session.tactile_reference() is None  # never another sensor's frame
+    assert any("another device" in p for p in foreign.problems)
+
+
+def test_the_live_force_zeroes_on_the_stored_reference() -> None:
+    renderer = GelSightRenderer(seed=2)
+    rng = np.random.default_rng(0)
+    rest = renderer.render(None, rng)
+    pressed = renderer.render(TactileContact(1.0, (0.4, 0.0), (0.5, 0.5), 0.15), rng)
+
+    def frame(rgb: np.ndarray) -> Frame:
+        return Frame(Stamp(0, 0, 0), rgb)
+
+    tracker = ForceTracker()
+    first = tracker.update(frame(pressed))  # no stored reference: zeroed on the first live frame
+    assert first is not None and np.abs(first).max() < 1e-3 and tracker.source == "a live frame"
+    tracker.use_reference(rest, key=1)
+    force = tracker.update(frame(pressed))
+    assert force is not None and "stored reference" in tracker.source
+    np.testing.assert_allclose(
+        force, Estimator(rest, method=tracker.method)(pressed)
+    )  # what conversion computes
+    assert abs(force[0]) > 0.1
+    tracker.use_reference(rest, key=1)  # every tab's refresh says the same: nothing changes
+    tracker.rezero()
+    live = tracker.update(frame(pressed))
+    assert live is not None and np.abs(live).max() < 1e-3 and "re-zeroed" in tracker.source
+    tracker.use_reference(rest, key=1)
+    assert "re-zeroed" in tracker.source  # still the operator's live zero
+    tracker.use_reference(rest, key=2)  # a new reference was captured: back to the stored one
+    again = tracker.update(frame(pressed))
+    assert again is not None and "stored reference" in tracker.source and abs(again[0]) > 0.1
+
+
+def test_a_gelsight_unplugged_mid_episode_stops_it_and_says_which(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    v4l2 = FakeV4L2(tmp_path / "v4l").install(monkeypatch)
+    camera = v4l2.plug()
+    name = v4l2.by_id_name(camera)
+    base = app_rig(seed=4)
+    small = SimCameraConfig(width=160, height=120)
+    rig = replace(base, devices={**base.devices, "front": small, "wrist": small, "tactile": v4l2.config()})
+    setup = Setup(countdown_s=0, operator="ada")
+    with RecordSession(DataRoot(tmp_path / "data"), rig, settings=SETTINGS, setup=setup) as session:
+        wait_until_live(session.rig)
+        session.claim("a")
+        session.start("a")
+        time.sleep(0.5)
+        v4l2.unplug(camera)
+        _wait(lambda: session.status().state == "review", 10, tick=session)
+        review = session.status().review
+        assert review is not None and review.stop_reason == "device_error"
+        assert "no data from tactile" in review.notes and name in review.notes
+        assert "unplugged" in review.notes and "USB cable" in review.notes
+        sidecar = read_sidecar(review.path)
+        assert sidecar is not None and sidecar["status"] == "complete"  # the episode is kept
+        assert len(read_episode(review.path).streams["tactile"].capture_ns) >= 5
 
 
 # ---- the target input on its own --------------------------------------------------------------------------

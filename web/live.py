@@ -46,23 +46,47 @@ class _Tab:
 
 
 class ForceTracker:
-    """The tactile stream's virtual force, live: the same estimator the converter uses, against a reference
-    taken when nothing touches the gel (the first frame, or whenever the operator re-zeroes)."""
+    """The tactile stream's virtual force, live: the same estimator the converter uses, against the recording
+    set's stored no-contact reference (the one its episodes carry, see `use_reference`), else against a live
+    frame: the first one, or the one when the operator re-zeroes the view."""
 
     def __init__(self, *, method: str = "markers") -> None:
         self.method = method
         self._estimator: Estimator | None = None
         self._rezero = True
+        self._stored: np.ndarray | None = None  # the set's stored reference, when it has one
+        self._stored_key: object = None
+        self._live_zero = False  # the operator re-zeroed on a live frame since the stored one was set
+        self.source = "the first live frame"  # what the live force is zeroed on, for the page
         self.history: deque[tuple[float, float, float, float]] = deque()  # (t, fx, fy, fz)
         self.error: str | None = None
 
     def rezero(self) -> None:
+        """Zero the live view on the next frame (the episodes keep the stored reference)."""
+        self._rezero = True
+        self._live_zero = True
+
+    def use_reference(self, rgb: np.ndarray | None, *, key: object = None) -> None:
+        """Zero on this stored no-contact frame (None: on live frames). Cheap when `key` is unchanged, so every
+        tab's refresh may call it."""
+        if key == self._stored_key and (rgb is None) == (self._stored is None):
+            return
+        self._stored, self._stored_key = rgb, key
+        self._live_zero = False
         self._rezero = True
 
     def update(self, frame: Frame) -> np.ndarray | None:
         try:
             if self._rezero or self._estimator is None:
-                self._estimator = Estimator(frame.rgb, method=self.method)
+                stored = self._stored
+                if stored is not None and not self._live_zero and stored.shape == frame.rgb.shape:
+                    self._estimator = Estimator(stored, method=self.method)
+                    self.source = "the recording set's stored reference (what the episodes carry)"
+                else:
+                    self._estimator = Estimator(frame.rgb, method=self.method)
+                    self.source = "a live frame" + (
+                        " (re-zeroed: the episodes carry the stored reference)" if stored is not None else ""
+                    )
                 self._rezero = False
             force = self._estimator(frame.rgb)
             self.error = None

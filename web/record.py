@@ -24,20 +24,20 @@ import numpy as np
 from collect import __version__
 from collect.clock import now_ns
 from collect.config import RigConfig, TargetTeleopConfig
-from collect.devices import Frame
+from collect.devices import DeviceError, Frame, device_notes
 from collect.files import FolderLockedError, folder_lock
 from collect.monitor import RigMonitor, StreamHealth
 from collect.recorder.episode import EpisodeInfo, Outcome, episode_stem
 from collect.recorder.recorder import EpisodeResult, Recorder, RecorderError, RecorderSettings
-from collect.rig import Rig
-from collect.session import recover_folder
+from collect.rig import GripperInput, Rig
+from collect.session import recover_folder, silence_note, silent_streams
 from collect.sim.state import WorldSnapshot
 from collect.sim.world import SimWorld
+from collect.tactile_reference import SessionReferences, TactileReference
 from collect.teleop import TargetTeleop
 from web.paths import DataRoot, check_name
 
 State = Literal["idle", "countdown", "recording", "review", "reset"]
-SILENT_STREAM_S = 2.0  # a stream silent this long during a recording stops the episode (kept, marked)
 
 
 class NotAllowed(RuntimeError):
@@ -89,6 +89,16 @@ class Review:
 
 
 @dataclass(frozen=True)
+class ReferenceStatus:
+    """The recording set's no-contact tactile reference (the virtual force's zero), as the page shows it."""
+
+    stream: str  # the tactile stream
+    text: str  # e.g. "taken 12 min ago (2025-06-01 10:12) on usb-...-video-index0", or what happens if none
+    problems: list[str]  # stale, other device, unreadable: each says what to do
+    captured_ns: int | None  # of the reference in use; None when there is none
+
+
+@dataclass(frozen=True)
 class Status:
     """Everything a page shows, as one consistent snapshot."""
 
@@ -108,6 +118,8 @@ class Status:
     episodes_in_set: int
     can_autopilot: bool
     version: int  # increases with every change of state, so pages redraw only when needed
+    notes: dict[str, list[str]] = field(default_factory=dict)  # per device: what the operator should know
+    tactile_reference: ReferenceStatus | None = None  # None: the rig has no tactile sensor
 
 
 class RecordSession:
@@ -133,6 +145,7 @@ class RecordSession:
         self._version = 0
         self._episode_index = 0
         self._folder_lock: contextlib.ExitStack | None = None
+        self._references: SessionReferences | None = None  # the recording set's tactile references
         self._listeners: list[Callable[[], None]] = []
         self.rig: Rig
         self.recorder: Recorder
@@ -287,6 +300,47 @@ class RecordSession:
             self.rig.resume()
             self._changed("emergency stop released")
 
+    # ---- the no-contact tactile reference --------------------------------------------------------------------
+    def capture_tactile_reference(self, client: str) -> list[TactileReference]:
+        """Store the tactile sensor's current frame as the recording set's no-contact reference (nothing may
+        touch the gel): every episode recorded from now on carries it and the live force view zeroes on it."""
+        with self._lock:
+            self._require(client, "idle")
+            references = self._references
+            if references is None or not references.streams:
+                raise NotAllowed("this rig has no tactile sensor")
+            try:
+                taken = references.capture(timeout_s=1.0)
+            except (DeviceError, OSError, ValueError) as e:
+                raise NotAllowed(f"no tactile reference taken: {e}") from e
+            self._changed(
+                f"tactile reference captured on {taken[0].device}: the episodes of "
+                f"{self._setup.recordings} carry it from now on"
+            )
+            return taken
+
+    def tactile_reference(self) -> TactileReference | None:
+        """The reference the episodes get (and the live view should zero on), if one fits this rig."""
+        with self._lock:
+            usable = self._references.usable() if self._references is not None else {}
+            return next(iter(usable.values()), None)
+
+    def _reference_status(self) -> ReferenceStatus | None:
+        references = self._references
+        if references is None or not references.streams:
+            return None
+        stream = references.streams[0][0].name
+        reference = references.usable().get(stream)
+        if reference is not None:
+            text, captured = reference.describe(), reference.captured_ns
+        else:
+            text = (
+                "none for this recording set: the live view zeroes on its first frame and the converter picks "
+                "contact-free frames; capture one with nothing touching the gel"
+            )
+            captured = None
+        return ReferenceStatus(stream, text, references.problems(), captured)
+
     # ---- teleoperation (the gizmo, the keys and the gripper slider) ---------------------------------------
     def set_target(self, client: str, position: np.ndarray, rotation: np.ndarray | None = None) -> None:
         with self._lock:
@@ -301,7 +355,11 @@ class RecordSession:
     def set_gripper(self, client: str, value: float) -> None:
         with self._lock:
             self._require(client)
-            self._teleop().set_gripper(value)
+            # the target input (unless its autopilot drives), or any input with a gripper control of its own
+            control = self._teleop() if self.teleop is not None else self.rig.devices.get("teleop")
+            if not isinstance(control, GripperInput):
+                raise NotAllowed("this rig's teleop input has no gripper control (see the rig config)")
+            control.set_gripper(value)
 
     def _teleop(self) -> TargetTeleop:
         teleop = self.teleop
@@ -320,21 +378,12 @@ class RecordSession:
                 self._begin()
             elif self._state == "recording":
                 failure = self.recorder.failure
-                silent = [
-                    h.name
-                    for h in self.monitor.snapshot()
-                    if h.kind != "teleop" and (h.age_s or 0) > SILENT_STREAM_S
-                ]
+                silent = silent_streams(self.rig)
                 if failure is not None:
                     self._finish(Outcome(stop_reason="stopped"))
                 elif silent:
-                    details = "; ".join(f"{k}: {v}" for k, v in self.rig.errors.items())
                     self._finish(
-                        Outcome(
-                            stop_reason="device_error",
-                            notes=f"[app] no data from {', '.join(silent)}"
-                            + (f" ({details})" if details else ""),
-                        )
+                        Outcome(stop_reason="device_error", notes=silence_note(self.rig, silent, who="app"))
                     )
                 elif self.recorder.elapsed_s() >= self._setup.max_seconds:
                     self._finish(Outcome(stop_reason="completed", notes="[app] reached the maximum length"))
@@ -364,6 +413,8 @@ class RecordSession:
                 episodes_in_set=self._episode_index,
                 can_autopilot=self.teleop is not None and self.teleop.can_autopilot,
                 version=self._version,
+                notes=device_notes(self.rig.devices),
+                tactile_reference=self._reference_status(),
             )
 
     def objects(self) -> WorldSnapshot | None:
@@ -394,12 +445,21 @@ class RecordSession:
             start_time_ns=start,
             extra={"kind": "demo", "index": str(self._episode_index), "seed": str(self._seed())},
         )
+        if self._references is not None:
+            info.extra.update(self._references.episode_extra())
         try:
-            self.recorder.start(path, info, planned_seconds=min(setup.max_seconds, 120.0))
+            self.recorder.start(
+                path,
+                info,
+                planned_seconds=min(setup.max_seconds, 120.0),
+                calibrations=self.rig.calibrations(),
+            )
         except RecorderError as e:
             self._state = "idle"
             self._changed(f"cannot start recording: {e}")
             return
+        if self._references is not None:
+            self._references.write_into(self.recorder)  # the session's no-contact reference, if one fits
         if setup.autopilot and self.teleop is not None:
             self.teleop.set_autopilot(True)
         self._state = "recording"
@@ -455,6 +515,7 @@ class RecordSession:
         recovered = recover_folder(folder, log=lambda _line: None)
         self._release_folder()
         self._folder_lock = stack
+        self._references = SessionReferences(folder, self.rig)
         self._episode_index = len(list(folder.glob("*.mcap")))
         if recovered:
             self._message = (

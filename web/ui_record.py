@@ -164,8 +164,19 @@ class RecordTab:
                 title="virtual force (last 10 s)",
                 aspect=2.2,
             )
-            self.rezero = gui.add_button("Re-zero tactile (nothing touching)", icon=viser.Icon.REFRESH)
+            self.rezero = gui.add_button(
+                "Re-zero tactile (nothing touching)",
+                icon=viser.Icon.REFRESH,
+                hint="zeroes this live view only; the episodes carry the stored reference",
+            )
+            self.capture_reference = gui.add_button(
+                "Capture tactile reference (nothing touching)",
+                icon=viser.Icon.CAMERA,
+                hint="stores the gel's no-contact frame for this recording set: every episode and the live view use it",
+            )
+            self.reference_text = gui.add_markdown("")
         self.rezero.on_click(lambda _: feed.force.rezero())
+        self.capture_reference.on_click(lambda _: run(self._capture_reference))
         feed.attach(client, images)
 
         with gui.add_folder("Teleop"):
@@ -209,7 +220,9 @@ class RecordTab:
 
         def toggle_gripper() -> None:
             target = s.teleop.target() if s.teleop is not None else None
-            s.set_gripper(me, 0.0 if target is None or target[2] > 425 else 850.0)
+            # other inputs (free drive) keep their gripper target apart: the gripper stream reports it
+            opening = target[2] if target is not None else getattr(s.rig.latest("gripper"), "target", 850.0)
+            s.set_gripper(me, 0.0 if opening > 425 else 850.0)
 
         bindings: list[tuple[str, Any, Callable[[], object]]] = [
             ("Start / stop recording", "space", start_stop),
@@ -243,6 +256,13 @@ class RecordTab:
         value = handle.value
         if not notify_errors(self.client, lambda: self.session.configure(self.id, **{name: value})):
             set_value(handle, getattr(self.session.status().setup, name))  # show what is really in force
+
+    def _capture_reference(self) -> None:
+        taken = self.session.capture_tactile_reference(self.id)
+        self.feed.force.use_reference(taken[0].rgb, key=taken[0].captured_ns)
+        self.client.add_notification(
+            "Tactile reference stored", taken[0].describe(), color="green", auto_close_seconds=4.0
+        )
 
     def _label_notes(self) -> None:
         status = self.session.status()
@@ -317,13 +337,17 @@ class RecordTab:
             self.fields["autopilot"].visible = status.can_autopilot
             for button in (self.success, self.failure, self.keep, self.discard):
                 button.disabled = not mine
+            self.capture_reference.disabled = not (mine and state == "idle")
         self._refresh_review(status)
+        self._refresh_reference(status)
         bad = [h.name for h in status.health if not h.ok]
         health = (
             "devices ok"
             if not bad and not status.errors
             else "**check: " + ", ".join(bad + list(status.errors)) + "**"
         )
+        if status.notes:
+            health += f" · {sum(len(n) for n in status.notes.values())} device note(s) in Devices"
         rec = f"● REC {_clock(status.elapsed_s)}" if state == "recording" else state
         live = f"{'**EMERGENCY STOP** · ' if status.estopped else ''}{rec} · {health}"
         if self._cache.changed("live", live):
@@ -335,6 +359,19 @@ class RecordTab:
             set_value(self.progress, 100.0 * (1 - status.countdown_left_s / status.setup.countdown_s))
         elif self._cache.changed("progress", state):
             self.progress.visible = False
+
+    def _refresh_reference(self, status: Status) -> None:
+        """The set's no-contact reference: its age and warnings; the live force view zeroes on it."""
+        ref = status.tactile_reference
+        if self._cache.changed("has_tactile", ref is not None):
+            self.capture_reference.visible = ref is not None
+        if ref is None:
+            return
+        stored = self.session.tactile_reference() if ref.captured_ns is not None else None
+        self.feed.force.use_reference(None if stored is None else stored.rgb, key=ref.captured_ns)
+        text = f"**tactile reference**: {ref.text}" + "".join(f"\n\n**⚠ {p}**" for p in ref.problems)
+        if self._cache.changed("reference", text):
+            self.reference_text.content = text
 
     def _refresh_review(self, status: Status) -> None:
         review = status.review
@@ -382,8 +419,12 @@ class RecordTab:
             rows.append("this tab receives: " + ", ".join(f"{k} {v:.0f} fps" for k, v in sent.items()))
         for role, error in status.errors.items():
             rows.append(f"\n**{role}**: {error}")
+        for role, notes in status.notes.items():
+            rows += [f"\n**{role}** (note): {note}" for note in notes]
         if self.feed.force.error:
             rows.append(f"\n**tactile**: {self.feed.force.error}")
+        if status.tactile_reference is not None:
+            rows.append(f"\nlive force zeroed on {self.feed.force.source}")
         text = "\n".join(rows)
         if self._cache.changed("devices", text):
             self.devices.content = text

@@ -5,6 +5,8 @@ capture time mapped to the host clock, sequence = the device's frame counter, tr
 
     /front/image, /wrist/image   foxglove.CompressedImage (JPEG)
     /<camera>/depth              foxglove.CompressedImage (16-bit PNG, millimetres; cameras with depth on)
+    /<camera>/calibration        foxglove.CameraCalibration, once at the start (cameras that know intrinsics)
+    /<camera>/extrinsics         foxglove.FrameTransform, once at the start (cameras whose pose is calibrated)
     /tactile/image               foxglove.CompressedImage (JPEG q95, see `recorder.TACTILE_JPEG_QUALITY`)
     /tactile/reference           foxglove.CompressedImage (PNG): a no-contact calibration frame, if one was taken
     /arm/state                   vtam.ArmState       (~100 Hz)
@@ -12,6 +14,7 @@ capture time mapped to the host clock, sequence = the device's frame counter, tr
     /gripper/state               vtam.GripperState
     /teleop/command              vtam.TeleopCommand  (30 Hz control ticks)
     metadata "episode"           at the start: task, operator, rig, software version, start time, streams
+    metadata "calibration"       at the start, with calibrated cameras: each one's CameraCalibration (JSON)
     metadata "outcome", "sync"   at the end: success, notes, stop reason; synchronisation diagnostics (JSON)
 
 `<name>.json` (the sidecar) is rewritten atomically at the start (status "recording") and the end (status
@@ -25,13 +28,14 @@ import contextlib
 import json
 import os
 import re
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
 from mcap.writer import CompressionType, Writer
 
-from collect.devices import StreamInfo
+from collect.devices import CameraCalibration, StreamInfo
 from collect.recorder import messages
 
 PROFILE = "vtam-episode"
@@ -51,6 +55,16 @@ def depth_topic(stream: StreamInfo) -> str:
 def reference_topic(stream: StreamInfo) -> str:
     """A tactile stream's no-contact calibration frame(s), written when the operator calibrates."""
     return f"/{stream.name}/reference"
+
+
+def calibration_topic(stream: StreamInfo | str) -> str:
+    """A camera's intrinsics, written once at the start of the episode."""
+    return f"/{stream if isinstance(stream, str) else stream.name}/calibration"
+
+
+def extrinsics_topic(stream: StreamInfo | str) -> str:
+    """A camera's calibrated pose on the rig, written once at the start of the episode."""
+    return f"/{stream if isinstance(stream, str) else stream.name}/extrinsics"
 
 
 TF_TOPIC = "/tf"
@@ -129,7 +143,14 @@ def read_sidecar(mcap_path: Path) -> dict[str, Any] | None:
 class EpisodeFile:
     """Writes one episode's MCAP. Not thread-safe: only the recorder's writer thread calls it."""
 
-    def __init__(self, path: Path, info: EpisodeInfo, streams: list[StreamInfo]) -> None:
+    def __init__(
+        self,
+        path: Path,
+        info: EpisodeInfo,
+        streams: list[StreamInfo],
+        *,
+        calibrations: Mapping[str, CameraCalibration] | None = None,
+    ) -> None:
         self.path = path
         self.info = info
         self._stream: IO[bytes] = open(path, "xb")  # noqa: SIM115 - closed in finish()/abandon()
@@ -152,9 +173,27 @@ class EpisodeFile:
             if stream.kind == "arm":
                 self._register(TF_TOPIC, messages.FrameTransforms)
         self._writer.add_metadata("episode", info.to_metadata())
+        self.messages = 0
+        if calibrations:
+            self._write_calibrations(calibrations, info.start_time_ns)
         self.flush()
         self.bytes_written = self.good_offset
-        self.messages = 0
+
+    def _write_calibrations(self, calibrations: Mapping[str, CameraCalibration], stamp_ns: int) -> None:
+        """One CameraCalibration (and, if measured, one extrinsics transform) per camera, before any sample;
+        the full records, with the vendor's model name, also go into metadata "calibration"."""
+        for stream, cal in calibrations.items():
+            frame_id = stream  # the images' frame_id: Foxglove pairs the two by it
+            self._register(calibration_topic(stream), messages.CameraCalibrationMsg)
+            data = messages.camera_calibration(cal, frame_id=frame_id, stamp_ns=stamp_ns)
+            self.write(calibration_topic(stream), stamp_ns, stamp_ns, 0, data)
+            if cal.extrinsics is not None:
+                self._register(extrinsics_topic(stream), messages.FrameTransform)
+                data = messages.camera_extrinsics(cal, frame_id=frame_id, stamp_ns=stamp_ns)
+                self.write(extrinsics_topic(stream), stamp_ns, stamp_ns, 0, data)
+        self._writer.add_metadata(
+            "calibration", {stream: json.dumps(asdict(cal)) for stream, cal in calibrations.items()}
+        )
 
     def _register(self, topic: str, cls: Any) -> None:
         name = cls.DESCRIPTOR.full_name

@@ -1,9 +1,9 @@
 """Protobuf messages of an episode file: Foxglove's schemas where one fits, typed `vtam.*` messages otherwise.
 
-Images are `foxglove.CompressedImage` and the arm's link poses `foxglove.FrameTransforms`, so Foxglove and
-Rerun show them as they are. Arm, gripper and teleop samples are typed `vtam.*` messages built here from a
-descriptor (no generated code to keep in sync); their full schema is embedded in every file, so any protobuf
-reader decodes them.
+Images are `foxglove.CompressedImage`, camera intrinsics `foxglove.CameraCalibration` and the arm's link poses
+`foxglove.FrameTransforms`, so Foxglove and Rerun show them as they are. Arm, gripper and teleop samples are
+typed `vtam.*` messages built here from a descriptor (no generated code to keep in sync); their full schema is
+embedded in every file, so any protobuf reader decodes them.
 """
 
 from __future__ import annotations
@@ -11,13 +11,14 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration as CameraCalibrationMsg
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory, timestamp_pb2
 from mcap_protobuf.schema import build_file_descriptor_set
 
-from collect.devices import ArmState, Frame, GripperState, TeleopCommand
+from collect.devices import ArmState, CameraCalibration, Frame, GripperState, TeleopCommand
 from collect.geometry import matrix_to_quat_xyzw
 
 _F = descriptor_pb2.FieldDescriptorProto
@@ -162,6 +163,36 @@ def teleop_command(sample: TeleopCommand) -> bytes:
     return bytes(msg.SerializeToString())
 
 
+def camera_calibration(calibration: CameraCalibration, *, frame_id: str, stamp_ns: int) -> bytes:
+    """`foxglove.CameraCalibration` of an image stream: its intrinsics for the raw (distorted) image, with P the
+    monocular projection [K | 0] and R the identity (no rectification)."""
+    k = calibration.K
+    msg = CameraCalibrationMsg(
+        timestamp=_timestamp(stamp_ns),
+        frame_id=frame_id,
+        width=calibration.width,
+        height=calibration.height,
+        distortion_model=calibration.distortion_model,
+        D=list(calibration.D),
+        K=list(k),
+        R=[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+        P=[k[0], k[1], k[2], 0.0, k[3], k[4], k[5], 0.0, k[6], k[7], k[8], 0.0],
+    )
+    return bytes(msg.SerializeToString())
+
+
+def camera_extrinsics(calibration: CameraCalibration, *, frame_id: str, stamp_ns: int) -> bytes:
+    """The camera's measured pose as a `foxglove.FrameTransform` from its parent frame to `frame_id`."""
+    pose = calibration.extrinsics
+    if pose is None:
+        raise ValueError(f"{frame_id}: the camera has no extrinsics to write")
+    t = FrameTransform(parent_frame_id=pose.parent_frame, child_frame_id=frame_id)
+    t.timestamp.CopyFrom(_timestamp(stamp_ns))
+    t.translation.x, t.translation.y, t.translation.z = pose.translation
+    t.rotation.x, t.rotation.y, t.rotation.z, t.rotation.w = pose.rotation_xyzw
+    return bytes(t.SerializeToString())
+
+
 def frame_transforms(capture_ns: int, poses: tuple[np.ndarray, ...], tcp: np.ndarray) -> bytes:
     """Each link's pose relative to its parent (link_base in `world`), plus the TCP in link6."""
     msg = FrameTransforms()
@@ -183,11 +214,15 @@ def frame_transforms(capture_ns: int, poses: tuple[np.ndarray, ...], tcp: np.nda
 __all__ = [
     "LINK_FRAMES",
     "ArmStateMsg",
+    "CameraCalibrationMsg",
     "CompressedImage",
+    "FrameTransform",
     "FrameTransforms",
     "GripperStateMsg",
     "TeleopCommandMsg",
     "arm_state",
+    "camera_calibration",
+    "camera_extrinsics",
     "compressed_image",
     "decode_image",
     "frame_transforms",

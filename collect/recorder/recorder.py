@@ -18,6 +18,7 @@ import queue
 import shutil
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,7 +27,15 @@ import cv2
 import numpy as np
 
 from collect.clock import now_ns
-from collect.devices import ArmState, Frame, GripperState, Sample, StreamInfo, TeleopCommand
+from collect.devices import (
+    ArmState,
+    CameraCalibration,
+    Frame,
+    GripperState,
+    Sample,
+    StreamInfo,
+    TeleopCommand,
+)
 from collect.files import write_json_atomic
 from collect.recorder import messages
 from collect.recorder.diagnostics import StreamAccumulator, SyncReport
@@ -177,8 +186,17 @@ class Recorder:
         active = self._active
         return {} if active is None else dict(active.counts)
 
-    def start(self, path: Path, info: EpisodeInfo, *, planned_seconds: float | None = None) -> None:
-        """Open `path` (must not exist) and start recording into it."""
+    def start(
+        self,
+        path: Path,
+        info: EpisodeInfo,
+        *,
+        planned_seconds: float | None = None,
+        calibrations: Mapping[str, CameraCalibration] | None = None,
+    ) -> None:
+        """Open `path` (must not exist) and start recording into it.
+
+        `calibrations` (by image stream name, e.g. `Rig.calibrations()`) are written at the start of the file."""
         with self._lock:
             if self._closed:
                 raise RecorderError("the recorder is closed")
@@ -188,12 +206,17 @@ class Recorder:
             self._check_free_space(path.parent, planned_seconds)
             if path.exists():
                 raise RecorderError(f"{path} already exists; episodes are never overwritten")
+            for stream in calibrations or {}:
+                if stream not in self._by_name or self._by_name[stream].kind != "image":
+                    raise RecorderError(
+                        f"a calibration for {stream!r}, which is not a camera stream of this rig"
+                    )
             info.start_time_ns = info.start_time_ns or now_ns()
             if not info.streams:
                 info.streams = [asdict(s) | {"topic": topic_for(s)} for s in self.streams]
             try:
                 write_json_atomic(sidecar_path(path), episode_sidecar(info, status="recording"))
-                file = EpisodeFile(path, info, self.streams)
+                file = EpisodeFile(path, info, self.streams, calibrations=calibrations)
             except OSError as e:
                 sidecar_path(path).unlink(missing_ok=True)
                 raise RecorderError(
@@ -399,9 +422,14 @@ class Recorder:
 
     def estimated_bytes_per_second(self) -> float:
         """A generous estimate of the episode data rate, for the free-space check."""
-        total = 0.0
-        for s in self.streams:
-            pixels = s.width * s.height
-            per = {"image": 0.25 * pixels, "tactile": 0.5 * pixels}.get(s.kind, 600.0)
-            total += per * s.rate_hz
-        return total
+        return estimate_bytes_per_second(self.streams)
+
+
+def estimate_bytes_per_second(streams: list[StreamInfo]) -> float:
+    """A generous estimate of an episode's data rate from its streams (JPEG cameras, PNG-ish tactile)."""
+    total = 0.0
+    for s in streams:
+        pixels = s.width * s.height
+        per = {"image": 0.25 * pixels, "tactile": 0.5 * pixels}.get(s.kind, 600.0)
+        total += per * s.rate_hz
+    return total

@@ -14,8 +14,18 @@ import cv2
 import numpy as np
 
 from collect.clock import ClockMapper, Ticker, now_ns, sleep_until_ns
-from collect.devices import ArmState, DeviceError, Frame, GripperState, Role, Stamp, StreamInfo
-from collect.kinematics import DEFAULT_WORKSPACE, JOINT_LIMITS, IKError
+from collect.devices import (
+    ArmState,
+    CameraCalibration,
+    CameraExtrinsics,
+    DeviceError,
+    Frame,
+    GripperState,
+    Role,
+    Stamp,
+    StreamInfo,
+)
+from collect.kinematics import IKError, clamp_tcp_step, limit_joint_step
 
 if TYPE_CHECKING:
     from collect.config import SimArmConfig, SimCameraConfig, SimGripperConfig, SimTactileConfig
@@ -183,6 +193,27 @@ class SimCamera(_SimSensor):
 
         return wrist_camera_pose(snapshot.tcp_pose) if self.role == "wrist" else front_camera_pose()
 
+    def calibration(self) -> CameraCalibration:
+        """The renderer's pinhole model (no distortion) and the camera's exact pose: the wrist camera's in the
+        TCP frame, the front camera's in the world."""
+        from collect.sim.render import front_camera_pose, wrist_camera_pose
+
+        m = self._renderer.camera
+        if self.role == "wrist":
+            pose = CameraExtrinsics.from_matrix("tcp", wrist_camera_pose(np.eye(4)))
+        else:
+            pose = CameraExtrinsics.from_matrix("world", front_camera_pose())
+        return CameraCalibration.pinhole(
+            width=m.width,
+            height=m.height,
+            fx=m.fx,
+            fy=m.fy,
+            cx=m.cx,
+            cy=m.cy,
+            frame_id=self.role,
+            extrinsics=pose,
+        )
+
     def _render(self, snapshot: WorldSnapshot) -> np.ndarray:
         return self._noise(self._renderer.render(snapshot, self.camera_pose(snapshot)))
 
@@ -204,7 +235,12 @@ class SimTactile(_SimSensor):
 
 
 class SimArm(_SimDevice):
-    """The xArm6's 100 Hz report stream and a servo-style command interface with the real limits."""
+    """The xArm6's 100 Hz report stream and a servo-style command interface with the real limits.
+
+    Commands go through the same clamps as the real arm's driver (`collect.kinematics.clamp_tcp_step` and
+    `limit_joint_step`: workspace, joint limits, the per-command Cartesian step). There is no per-command joint
+    step clamp: the simulated controller itself moves at most `max_joint_speed` toward the target.
+    """
 
     def __init__(self, role: Role, config: SimArmConfig, world: SimWorld) -> None:
         super().__init__(role, world)
@@ -213,6 +249,7 @@ class SimArm(_SimDevice):
         self._last_t = 0
         self._seq = 0
         self.last_error = ""  # the latest rejected command, in words
+        self._free_drive = False
 
     def streams(self) -> list[StreamInfo]:
         return [StreamInfo(self.role, "arm", self.config.rate_hz)]
@@ -231,20 +268,19 @@ class SimArm(_SimDevice):
             joint_velocities=snap.joint_velocities,
             tcp_position=snap.tcp_pose[:3, 3].copy(),
             tcp_rotation=snap.tcp_pose[:3, :3].copy(),
-            mode=1,
+            mode=2 if self._free_drive else 1,
             state=4 if self.world.halted else 2,
             error_code=0,
             link_poses=snap.link_poses,
         )
 
     def command_pose(self, tcp_position: np.ndarray, tcp_rotation: np.ndarray) -> np.ndarray | None:
+        if self._free_drive:
+            self.last_error = "in free drive the arm follows the operator's hand, not pose commands"
+            return None
         current = self.world.snapshot().tcp_pose[:3, 3]
-        target = DEFAULT_WORKSPACE.clamp(np.asarray(tcp_position, dtype=float))
-        step = target - current
-        norm = float(np.linalg.norm(step))
-        if norm > self.config.max_step_m:
-            # the per-step clamp of servo mode: never jump further than max_step_m in one command
-            target = current + step * (self.config.max_step_m / norm)
+        # the per-step clamp of servo mode: never jump further than max_step_m in one command
+        target = clamp_tcp_step(current, tcp_position, max_step_m=self.config.max_step_m)
         try:
             joints = self.world.solve_pose(target, tcp_rotation)
         except IKError as e:
@@ -255,9 +291,17 @@ class SimArm(_SimDevice):
     def command_joints(self, joints: np.ndarray) -> np.ndarray | None:
         if self.world.halted:
             return None
-        q = np.clip(np.asarray(joints, dtype=float), JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
+        if self._free_drive:
+            return np.array(joints, dtype=float)  # nothing is sent: the measured joints are the action
+        q = limit_joint_step(self.world.snapshot().joints, joints)
         self.world.set_joint_target(q)
         return q
+
+    def free_drive(self, on: bool, *, teach_sensitivity: int = 3) -> None:
+        """Free drive (the xArm's joint teaching mode 2). The simulator has no hand to move the arm, so in free
+        drive it holds its pose: the free-drive input then records a still arm and the gripper control."""
+        self._free_drive = on
+        self.world.set_joint_target(self.world.snapshot().joints)
 
     def stop(self) -> None:
         self.world.halt()
