@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from collect.config import ConfigError, RigConfig, SimCameraConfig, SimTactileConfig
+from collect.config import DEVICE_TYPES, ConfigError, RigConfig, SimCameraConfig, SimTactileConfig
 
 
 def write(tmp_path: Path, text: str) -> Path:
@@ -92,3 +92,21 @@ def test_missing_file(tmp_path: Path) -> None:
 def test_unknown_role_in_code() -> None:
     with pytest.raises(ConfigError, match=r"devices\.elbow"):
         RigConfig(devices={"elbow": SimCameraConfig()})  # type: ignore[dict-item]
+
+
+def test_the_example_real_rig_parses_and_builds_without_its_sdks() -> None:
+    """rigs/lab.toml, the file a lab copies: every device type real, built unopened (no SDK is imported)."""
+    rig = RigConfig.from_toml(Path(__file__).parent.parent / "rigs" / "lab.toml")
+    types = {role: cfg.type for role, cfg in rig.devices.items()}
+    assert types == {
+        "front": "realsense",
+        "wrist": "realsense",
+        "tactile": "gelsight-mini",
+        "arm": "xarm6",
+        "gripper": "xarm-gripper",
+        "teleop": "target",
+    }
+    devices = rig.build()
+    assert {s.name for d in devices.values() for s in d.streams()} >= {"front", "wrist", "tactile", "arm"}
+    for swap in ("spacemouse", "free-drive"):  # the alternatives the file's comments name
+        assert swap in DEVICE_TYPES

@@ -3,6 +3,7 @@
 vtam app --port P --data DIR                                the browser app on the (simulated) rig
 vtam record --out DIR --episodes N --seconds S --task NAME   record N episodes on the (simulated) rig
 vtam record --recover FILE                                  repair a truncated episode in place
+vtam doctor [--rig rig.toml]                                what hardware is connected, and what to fix
 """
 
 from __future__ import annotations
@@ -41,8 +42,9 @@ class Record:
     reset_seconds: float = 0.0
     """Pause between episodes."""
     calibrate_tactile: bool = False
-    """Store each episode's first tactile frame as the no-contact reference for the virtual force (nothing
-    may touch the gel when an episode starts); without it the converter picks contact-free frames itself."""
+    """Capture the no-contact tactile reference at the start of the session (nothing may touch the gel),
+    stored in <out>/calibration/ and written into every episode; later sessions in the folder reuse it. Without
+    it, a reference already stored there is still used, else the converter picks contact-free frames itself."""
     jpeg_quality: int = 90
     """JPEG quality of the camera streams."""
     min_free_gb: float = 1.0
@@ -169,6 +171,33 @@ class App:
             print(f"error: {e}", file=sys.stderr)
             return 2
         return 0
+
+
+@dataclass
+class Doctor:
+    """List the rig hardware this machine sees (cameras, GelSight, arm, SpaceMouse), check libraries, udev
+    rules and disk, measure each stream's real rate, and say what to fix. Exit 1 only when a device the
+    --rig file names cannot be opened or read."""
+
+    rig: Path | None = None
+    """A rig TOML file: its xArm IPs are probed and its devices measured (default: whatever is detected)."""
+    data: Path = Path("data")
+    """Where recordings will go (its free disk is checked)."""
+    seconds: float = 3.0
+    """How long to measure each stream's rate (0: skip the measurement)."""
+
+    def run(self) -> int:
+        from collect.config import ConfigError, RigConfig
+        from collect.doctor import run_doctor
+
+        try:
+            rig = RigConfig.from_toml(self.rig) if self.rig is not None else None
+        except ConfigError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        report = run_doctor(rig, self.data, seconds=self.seconds)
+        print(report.format())
+        return 1 if report.failed else 0
 
 
 @dataclass
@@ -344,6 +373,7 @@ Command = (
     | Annotated[Episodes, tyro.conf.subcommand("episodes")]
     | Annotated[View, tyro.conf.subcommand("view")]
     | Annotated[Train, tyro.conf.subcommand("train")]
+    | Annotated[Doctor, tyro.conf.subcommand("doctor")]
 )
 
 
@@ -351,5 +381,5 @@ def main(argv: list[str] | None = None) -> None:
     args = sys.argv[1:] if argv is None else argv
     if args[:1] == ["train"]:
         sys.exit(train_main(args[1:]))
-    command: App | Record | Convert | Episodes | View = tyro.cli(Command, args=args, prog="vtam")  # type: ignore[assignment]
+    command: App | Record | Convert | Episodes | View | Doctor = tyro.cli(Command, args=args, prog="vtam")  # type: ignore[assignment]
     sys.exit(command.run())

@@ -1,0 +1,338 @@
+"""`vtam doctor`: what the rig PC can see and what to fix before recording.
+
+It looks for every device the rig can use (RealSense cameras, GelSight Minis, SpaceMice, and the xArm at each
+IP a rig file names), checks the system libraries the SDKs load, the udev rules and groups that give a normal
+user access, and the free disk; then it opens the devices and measures each stream's real rate for a few
+seconds. On a machine with no hardware it says "nothing found" and exits 0: only a device that a `--rig` file
+names and that cannot be opened or read is a failure (exit 1).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes.util
+import grp
+import itertools
+import os
+import shutil
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from collect.config import RigConfig
+from collect.devices import Device, DeviceError, StreamInfo
+from collect.drivers import Found
+
+Status = Literal["ok", "warn", "fail", "info"]
+UDEV_DIRS = (Path("/etc/udev/rules.d"), Path("/lib/udev/rules.d"), Path("/usr/lib/udev/rules.d"))
+MIN_FREE_GB = 20.0  # below this, a day of recording does not fit
+
+
+@dataclass
+class Check:
+    section: str  # "system", "cameras", "tactile", "arm", "spacemouse", "disk", "rates"
+    status: Status
+    text: str
+    fix: str = ""  # what to do, when status is warn or fail
+
+
+@dataclass
+class Rate:
+    stream: str
+    nominal_hz: float
+    measured_hz: float | None  # None: not a single sample arrived
+    samples: int
+    dropped: int  # counter gaps
+    error: str = ""
+
+
+@dataclass
+class Report:
+    checks: list[Check] = field(default_factory=list)
+    found: list[Found] = field(default_factory=list)
+    rates: list[Rate] = field(default_factory=list)
+
+    def add(self, section: str, status: Status, text: str, fix: str = "") -> None:
+        self.checks.append(Check(section, status, text, fix))
+
+    @property
+    def failed(self) -> bool:
+        return any(c.status == "fail" for c in self.checks)
+
+    def format(self) -> str:
+        marks = {"ok": "ok  ", "warn": "WARN", "fail": "FAIL", "info": "    "}
+        lines: list[str] = []
+        section = ""
+        for c in self.checks:
+            if c.section != section:
+                section = c.section
+                lines.append(f"\n{section}")
+            lines.append(f"  {marks[c.status]} {c.text}")
+            if c.fix and c.status in ("warn", "fail"):
+                lines.append(f"       fix: {c.fix}")
+        fixes = [c for c in self.checks if c.status in ("warn", "fail") and c.fix]
+        lines.append("")
+        if fixes:
+            lines.append(f"{len(fixes)} thing(s) to fix, listed above.")
+        else:
+            lines.append("nothing to fix.")
+        return "\n".join(lines).lstrip("\n")
+
+
+@dataclass(frozen=True)
+class System:
+    """Where the doctor looks; tests point it at a temporary tree."""
+
+    udev_dirs: tuple[Path, ...] = UDEV_DIRS
+    find_library: Callable[[str], str | None] = ctypes.util.find_library
+    groups: Callable[[], set[str]] = field(default=lambda: _user_groups())
+    is_root: Callable[[], bool] = field(default=lambda: os.geteuid() == 0)
+
+
+def _user_groups() -> set[str]:
+    names = set()
+    for gid in os.getgroups():
+        with contextlib.suppress(KeyError):
+            names.add(grp.getgrgid(gid).gr_name)
+    return names
+
+
+# ---- system ------------------------------------------------------------------------------------------------
+LIBRARIES = (
+    ("usb-1.0", "libusb-1.0", "pyrealsense2 (RealSense cameras)", "apt-get install libusb-1.0-0"),
+    ("udev", "libudev", "pyrealsense2 (RealSense cameras)", "apt-get install libudev1"),
+    ("hidapi-hidraw", "hidapi (hidraw)", "pyspacemouse (SpaceMouse)", "apt-get install libhidapi-hidraw0"),
+)
+# (what, how to recognise a rule for it, fix)
+UDEV_RULES = (
+    (
+        "RealSense cameras",
+        ("8086",),
+        "install librealsense's 99-realsense-libusb.rules into /etc/udev/rules.d, then "
+        "`udevadm control --reload && udevadm trigger` and replug the cameras",
+    ),
+    (
+        "SpaceMouse (hidraw)",
+        ("256f", "046d"),
+        'add /etc/udev/rules.d/99-spacemouse.rules with KERNEL=="hidraw*", ATTRS{idVendor}=="256f", '
+        'MODE="0666" (and the same for 046d), then reload udev and replug',
+    ),
+)
+
+
+def check_system(report: Report, system: System) -> None:
+    for name, label, user, fix in LIBRARIES:
+        path = system.find_library(name)
+        if path:
+            report.add("system", "ok", f"{label} found ({path}), needed by {user}")
+        else:
+            report.add("system", "warn", f"{label} not found: {user} cannot load", fix)
+    rules = _udev_rules(system.udev_dirs)
+    for what, vendors, fix in UDEV_RULES:
+        hits = [p.name for p, text in rules if any(f'"{v}"' in text for v in vendors)]
+        if hits:
+            report.add("system", "ok", f"udev rule for {what}: {', '.join(sorted(set(hits)))}")
+        else:
+            report.add("system", "warn", f"no udev rule for {what}: only root can open them", fix)
+    groups = system.groups()
+    if "video" in groups or system.is_root():
+        report.add("system", "ok", "this user may open video devices (GelSight Mini)")
+    else:
+        report.add(
+            "system",
+            "warn",
+            "this user is not in the 'video' group: the GelSight Mini's /dev/video node may be unreadable",
+            "sudo usermod -aG video $USER, then log out and in again",
+        )
+
+
+def _udev_rules(dirs: Iterable[Path]) -> list[tuple[Path, str]]:
+    out = []
+    for folder in dirs:
+        if not folder.is_dir():
+            continue
+        for path in sorted(folder.glob("*.rules")):
+            with contextlib.suppress(OSError):
+                out.append((path, path.read_text(errors="replace")))
+    return out
+
+
+# ---- devices -----------------------------------------------------------------------------------------------
+def check_devices(report: Report, rig: RigConfig | None, *, arm_timeout_s: float = 1.0) -> None:
+    from collect.drivers import gelsight, realsense, spacemouse, xarm
+
+    found_any = False
+    sections: list[tuple[str, str, Callable[[], list[Found]], str]] = [
+        ("cameras", "RealSense camera", realsense.discover, "plug the D455s into USB3 ports (blue)"),
+        (
+            "tactile",
+            "GelSight Mini",
+            gelsight.discover,
+            "plug the GelSight Mini in; check `ls /dev/v4l/by-id`",
+        ),
+        ("spacemouse", "SpaceMouse", spacemouse.discover, "plug the SpaceMouse in (optional)"),
+    ]
+    for section, what, discover, hint in sections:
+        try:
+            found = discover()
+        except DeviceError as e:
+            report.add(section, "warn", f"cannot look for a {what}: {e}")
+            continue
+        found_any |= bool(found)
+        _report_found(report, section, found)
+        if not found:
+            report.add(section, "info", f"no {what} found ({hint})")
+    ips = sorted(_arm_ips(rig))
+    for ip in ips:
+        try:
+            arm = xarm.probe(ip, timeout_s=arm_timeout_s)
+        except DeviceError as e:
+            report.add("arm", "fail", f"xArm at {ip}: {e}")
+            continue
+        found_any |= not arm.problems
+        _report_found(report, "arm", [arm], fail=True)
+    if not ips:
+        report.add("arm", "info", "no arm to look for: pass --rig rig.toml naming the xArm's IP")
+    if not found_any:
+        report.add("devices", "info", "nothing found: this machine has no rig hardware connected")
+
+
+def _report_found(report: Report, section: str, found: list[Found], *, fail: bool = False) -> None:
+    for f in found:
+        report.found.append(f)
+        details = ", ".join(f"{k} {v}" for k, v in f.details.items())
+        text = f"{f.name} {f.ident}" + (f" ({details})" if details else "")
+        if not f.problems:
+            report.add(section, "ok", text)
+        for problem in f.problems:
+            report.add(section, "fail" if fail else "warn", f"{text}: {problem}")
+
+
+def _arm_ips(rig: RigConfig | None) -> set[str]:
+    if rig is None:
+        return set()
+    return {str(ip) for cfg in rig.devices.values() if (ip := getattr(cfg, "ip", ""))}
+
+
+def check_disk(report: Report, data: Path, streams: list[StreamInfo]) -> None:
+    from collect.recorder.recorder import estimate_bytes_per_second
+
+    folder = data
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    usage = shutil.disk_usage(folder)
+    free_gb = usage.free / 1e9
+    hours = usage.free / max(1.0, estimate_bytes_per_second(streams)) / 3600
+    text = f"{free_gb:.1f} GB free under {data} (about {hours:.0f} h of recording with this rig)"
+    if free_gb < MIN_FREE_GB:
+        report.add(
+            "disk", "warn", text, f"free space, or record to a bigger disk with --data (< {MIN_FREE_GB:g} GB)"
+        )
+    else:
+        report.add("disk", "ok", text)
+
+
+# ---- rates -------------------------------------------------------------------------------------------------
+def measure(device: Any, seconds: float) -> Rate:
+    """Read an opened device for `seconds`; its rate from the capture times, its drops from counter gaps."""
+    info = device.streams()[0]
+    stamps: list[tuple[int, int]] = []
+    deadline = time.monotonic() + seconds
+    error = ""
+    while time.monotonic() < deadline:
+        try:
+            sample = device.read(timeout_s=min(1.0, max(0.05, deadline - time.monotonic())))
+        except DeviceError as e:
+            error = str(e)
+            if not stamps:
+                break
+            continue
+        stamps.append((sample.stamp.capture_ns, sample.stamp.seq))
+    rate = None
+    dropped = 0
+    if len(stamps) >= 2:
+        span = (stamps[-1][0] - stamps[0][0]) / 1e9
+        rate = (len(stamps) - 1) / span if span > 0 else None
+        dropped = sum(max(0, b[1] - a[1] - 1) for a, b in itertools.pairwise(stamps))
+    return Rate(info.name, info.rate_hz, rate, len(stamps), dropped, error)
+
+
+def measure_rates(report: Report, devices: dict[str, Device], seconds: float, *, named: bool) -> None:
+    """Open every device that streams, read them all at once for `seconds`, report rate and drops."""
+    streaming = {role: d for role, d in devices.items() if hasattr(d, "read")}
+    results: dict[str, Rate] = {}
+    with contextlib.ExitStack() as stack:
+        opened = {}
+        for role, device in streaming.items():
+            try:
+                device.open()
+            except Exception as e:
+                message = str(e) if isinstance(e, DeviceError) else f"{device.name} failed to open: {e!r}"
+                report.add("rates", "fail" if named else "warn", f"{role}: {message}")
+                continue
+            stack.callback(device.close)
+            opened[role] = device
+
+        def run(role: str, device: Any) -> None:
+            results[role] = measure(device, seconds)
+
+        threads = [threading.Thread(target=run, args=item, daemon=True) for item in opened.items()]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=seconds + 5.0)
+    for role, rate in results.items():
+        report.rates.append(rate)
+        if rate.measured_hz is None:
+            report.add("rates", "fail" if named else "warn", f"{role} ({rate.stream}): no data. {rate.error}")
+            continue
+        text = (
+            f"{role} ({rate.stream}): {rate.measured_hz:.1f} Hz measured, {rate.nominal_hz:g} Hz nominal, "
+            f"{rate.dropped} dropped of {rate.samples + rate.dropped}"
+        )
+        slow = rate.measured_hz < 0.9 * rate.nominal_hz
+        if slow or rate.error:
+            fix = "check the USB3 port and cable, and that no other program reads the device"
+            report.add("rates", "warn", text + (f"; {rate.error}" if rate.error else ""), fix)
+        else:
+            report.add("rates", "ok", text)
+
+
+def discovered_devices(found: list[Found]) -> dict[str, Device]:
+    """Devices to measure when no rig file names them: every camera and GelSight that was found."""
+    from collect.config import BuildContext
+    from collect.drivers.gelsight import GelSightMiniConfig
+    from collect.drivers.realsense import RealSenseConfig
+
+    ctx = BuildContext(seed=0)
+    devices: dict[str, Device] = {}
+    for i, f in enumerate(found):
+        if f.kind == "camera" and not f.problems:
+            devices[f"camera {f.ident}"] = RealSenseConfig(serial=f.ident).build("front", ctx)
+        elif f.kind == "tactile" and not f.problems:
+            devices[f"tactile {i}"] = GelSightMiniConfig(device=f.ident).build("tactile", ctx)
+    return devices
+
+
+def run_doctor(
+    rig: RigConfig | None, data: Path, *, seconds: float = 3.0, system: System | None = None
+) -> Report:
+    report = Report()
+    check_system(report, system or System())
+    check_devices(report, rig)
+    streams = [s for d in (rig or RigConfig()).build().values() for s in d.streams()]
+    check_disk(report, data, streams)
+    if seconds > 0:
+        devices: dict[str, Device] = (
+            {str(role): d for role, d in rig.build().items()}
+            if rig is not None
+            else discovered_devices(report.found)
+        )
+        if devices:
+            measure_rates(report, devices, seconds, named=rig is not None)
+        else:
+            report.add("rates", "info", "no device to measure")
+    return report

@@ -1,0 +1,141 @@
+"""`vtam doctor`: a useful report on a machine with no hardware, and the checks behind it."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from collect.config import RigConfig
+from collect.doctor import Report, System, check_system, run_doctor
+from tests.fakes import pyrealsense2 as fake_rs
+
+
+def _system(tmp_path: Path, *, libs: set[str], rules: dict[str, str], groups: set[str]) -> System:
+    folder = tmp_path / "rules.d"
+    folder.mkdir(exist_ok=True)
+    for name, text in rules.items():
+        (folder / name).write_text(text)
+    return System(
+        udev_dirs=(folder,),
+        find_library=lambda name: f"/usr/lib/lib{name}.so" if name in libs else None,
+        groups=lambda: groups,
+        is_root=lambda: False,
+    )
+
+
+def test_vtam_doctor_on_a_machine_without_hardware_exits_cleanly(tmp_path: Path) -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "vtam", "doctor", "--data", str(tmp_path), "--seconds", "0.5"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr + out.stdout
+    text = out.stdout
+    assert "nothing found" in text
+    for section in ("system", "cameras", "tactile", "spacemouse", "arm", "disk"):
+        assert f"\n{section}\n" in f"\n{text}", section
+    assert "no RealSense camera found" in text and "no GelSight Mini found" in text
+    assert "pass --rig rig.toml naming the xArm's IP" in text
+    assert "GB free under" in text
+    assert "Traceback" not in out.stderr
+
+
+def test_missing_libraries_and_udev_rules_say_how_to_fix_them(tmp_path: Path) -> None:
+    report = Report()
+    check_system(report, _system(tmp_path, libs={"udev"}, rules={}, groups={"users"}))
+    warned = {c.text.split(" ")[0]: c.fix for c in report.checks if c.status == "warn"}
+    assert "apt-get install libusb-1.0-0" in warned["libusb-1.0"]
+    assert "libhidapi-hidraw0" in warned["hidapi"]
+    assert "libudev" not in warned
+    fixes = " ".join(c.fix for c in report.checks if c.status == "warn")
+    assert "99-realsense-libusb.rules" in fixes and "hidraw" in fixes and "usermod -aG video" in fixes
+
+
+def test_installed_udev_rules_and_groups_are_recognised(tmp_path: Path) -> None:
+    rules = {
+        "99-realsense-libusb.rules": 'SUBSYSTEMS=="usb", ATTRS{idVendor}=="8086", MODE:="0666"\n',
+        "99-spacemouse.rules": 'KERNEL=="hidraw*", ATTRS{idVendor}=="256f", MODE="0666"\n',
+    }
+    report = Report()
+    check_system(
+        report, _system(tmp_path, libs={"usb-1.0", "udev", "hidapi-hidraw"}, rules=rules, groups={"video"})
+    )
+    assert [c for c in report.checks if c.status != "ok"] == []
+    texts = " ".join(c.text for c in report.checks)
+    assert "99-realsense-libusb.rules" in texts and "99-spacemouse.rules" in texts
+
+
+def test_the_simulated_rig_is_measured_at_its_real_rates(tmp_path: Path) -> None:
+    system = _system(tmp_path, libs=set(), rules={}, groups=set())
+    report = run_doctor(RigConfig(), tmp_path, seconds=1.5, system=system)
+    rates = {r.stream: r for r in report.rates}
+    assert set(rates) >= {"front", "wrist", "tactile", "arm", "gripper"}
+    for stream, nominal in (("front", 30.0), ("tactile", 25.0), ("arm", 100.0)):
+        measured = rates[stream].measured_hz
+        assert measured is not None and 0.8 * nominal < measured < 1.2 * nominal, (stream, measured)
+    assert not report.failed
+
+
+def test_a_named_device_that_cannot_open_fails_the_doctor(tmp_path: Path) -> None:
+    rig = tmp_path / "rig.toml"
+    rig.write_text(
+        """
+name = "lab"
+[devices.front]
+type = "realsense"
+serial = "123456789012"
+[devices.wrist]
+type = "sim-camera"
+[devices.tactile]
+type = "sim-gelsight"
+[devices.arm]
+type = "sim-xarm6"
+"""
+    )
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vtam",
+            "doctor",
+            "--rig",
+            str(rig),
+            "--data",
+            str(tmp_path),
+            "--seconds",
+            "0.5",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 1, out.stdout + out.stderr
+    fail = [line for line in out.stdout.splitlines() if "FAIL" in line]
+    assert any("123456789012" in line and "front" in line for line in fail), out.stdout
+
+
+def test_detected_cameras_are_listed_with_their_problems_and_measured(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    fake_rs.reset()
+    monkeypatch.setattr(fake_rs.context, "backend_error", None)
+    monkeypatch.setitem(sys.modules, "pyrealsense2", fake_rs)
+    try:
+        fake_rs.plug(fake_rs.FakeCamera("111122223333"))
+        fake_rs.plug(fake_rs.FakeCamera("444455556666", usb="2.1"))
+        system = _system(tmp_path, libs=set(), rules={}, groups=set())
+        report = run_doctor(None, tmp_path, seconds=1.0, system=system)
+    finally:
+        fake_rs.reset()
+    cameras = [c for c in report.checks if c.section == "cameras"]
+    assert [c.status for c in cameras if "111122223333" in c.text] == ["ok"]
+    usb2 = [c for c in cameras if "444455556666" in c.text]
+    assert usb2 and usb2[0].status == "warn" and "USB" in usb2[0].text
+    assert not any("nothing found" in c.text for c in report.checks)
+    (rate,) = report.rates  # only the camera without problems is opened and measured
+    assert rate.measured_hz is not None and 24.0 < rate.measured_hz < 36.0
+    assert "camera 111122223333" in report.format()
