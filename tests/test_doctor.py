@@ -139,3 +139,28 @@ def test_detected_cameras_are_listed_with_their_problems_and_measured(
     (rate,) = report.rates  # only the camera without problems is opened and measured
     assert rate.measured_hz is not None and 24.0 < rate.measured_hz < 36.0
     assert "camera 111122223333" in report.format()
+
+
+@pytest.mark.parametrize("command", ["record", "app"])
+def test_record_and_app_on_a_rig_whose_camera_is_absent_say_which_and_what_to_check(
+    tmp_path: Path, command: str
+) -> None:
+    """The real pyrealsense2 on this machine finds no camera: both commands stop before recording anything."""
+    rig = tmp_path / "rig.toml"
+    rig.write_text(
+        '[devices.front]\ntype = "realsense"\nserial = "123456789012"\n'
+        '[devices.wrist]\ntype = "sim-camera"\n[devices.tactile]\ntype = "sim-gelsight"\n'
+        '[devices.arm]\ntype = "sim-xarm6"\n'
+    )
+    out_dir = tmp_path / "out"
+    args = {"record": ["--out", str(out_dir), "--seconds", "1"], "app": ["--data", str(out_dir), "--port", "0"]}
+    out = subprocess.run(
+        [sys.executable, "-m", "vtam", command, "--rig", str(rig), *args[command]],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert "123456789012" in out.stderr and "vtam doctor" in out.stderr, out.stderr
+    assert "Traceback" not in out.stderr
+    assert not list(out_dir.rglob("*.mcap"))

@@ -597,3 +597,32 @@ def test_the_app_drives_the_free_drive_gripper_and_shows_an_arm_fault(
         s.resume("tab")  # 'Release emergency stop' re-enables the arm
         status = s.status()
         assert not status.estopped and box.state < 4 and box.mode == 2
+
+
+def test_the_apps_target_input_drives_the_real_arm_within_the_same_limits(
+    box: FakeController, tmp_path: Path
+) -> None:
+    """The gizmo's target, dragged 30 cm away at once, reaches the controller only as clamped small steps."""
+    from collect.rig import Rig
+    from collect.teleop import TargetTeleop
+
+    path = tmp_path / "rig.toml"
+    path.write_text(RIG_TOML.replace('type = "scripted"', 'type = "target"\nautopilot = false'))
+    config = RigConfig.from_toml(path)
+    arm_config = config.devices["arm"]
+    assert isinstance(arm_config, XArm6Config)
+    with Rig(config) as rig:
+        teleop = rig.devices["teleop"]
+        assert isinstance(teleop, TargetTeleop)
+        assert wait_for(lambda: isinstance(rig.latest("arm"), ArmState))
+        start = rig.latest("arm")
+        assert isinstance(start, ArmState)
+        goal = start.tcp_position + np.array([0.0, 0.3, 0.0])
+        teleop.set_target(goal, start.tcp_rotation)
+        assert wait_for(lambda: len(box.motion_commands()) > 25, timeout_s=10.0)
+    sent = [c.values for c in box.motion_commands()]
+    tcp = np.array([tcp_pose(q)[:3, 3] for q in sent])
+    assert np.max(np.linalg.norm(np.diff(tcp, axis=0), axis=1)) <= arm_config.max_step_m + 1e-6
+    assert np.max(np.abs(np.diff(np.array(sent), axis=0))) <= arm_config.max_joint_step_rad + 1e-9
+    assert tcp[-1][1] - tcp[0][1] > 0.05  # and it did move toward the target
+    assert all(DEFAULT_WORKSPACE.contains(p) for p in tcp)
