@@ -153,7 +153,10 @@ def test_record_and_app_on_a_rig_whose_camera_is_absent_say_which_and_what_to_ch
         '[devices.arm]\ntype = "sim-xarm6"\n'
     )
     out_dir = tmp_path / "out"
-    args = {"record": ["--out", str(out_dir), "--seconds", "1"], "app": ["--data", str(out_dir), "--port", "0"]}
+    args = {
+        "record": ["--out", str(out_dir), "--seconds", "1"],
+        "app": ["--data", str(out_dir), "--port", "0"],
+    }
     out = subprocess.run(
         [sys.executable, "-m", "vtam", command, "--rig", str(rig), *args[command]],
         capture_output=True,
