@@ -10,7 +10,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -65,6 +65,18 @@ def choose(page: Any, current: str, option: str) -> None:
     page.locator(f"[role=option][value='{option}']").click()
 
 
+def away(page: Any, done: Callable[[], bool], timeout_s: float) -> None:
+    """Leave the app until `done()` holds on the server, then open it again in the same tab."""
+    url = page.url
+    page.goto("about:blank")
+    deadline = time.monotonic() + timeout_s
+    while not done() and time.monotonic() < deadline:
+        time.sleep(0.5)
+    assert done(), f"still not done after {timeout_s:g} s"
+    page.goto(url)
+    button(page, "Start").wait_for()
+
+
 def test_record_an_episode_with_the_buttons(app: App, page: Any) -> None:
     _text(page, "Ready to record").wait_for()
     page.locator("img[src^='blob:']").first.wait_for()
@@ -95,7 +107,15 @@ def test_curate_convert_and_train(app: App, page: Any) -> None:
     _text(page, "✓ success").wait_for()
     screenshot(page, "curate-recordings")
     button(page, "Convert").click()
-    _text(page, re.compile(r"^(done|failed|cancelled)")).wait_for(timeout=300_000)
+    _text(page, re.compile(r"^converting")).wait_for()
+    screenshot(page, "curate-converting")
+    # while the conversion runs the page goes away (software WebGL costs this 2-core machine more than a
+    # core) and comes back to the truth: the job is the server's, not the page's
+    away(
+        page, lambda: all(j["state"] not in ("starting", "running") for j in app.curation.conversions()), 300
+    )
+    page.get_by_role("tab", name="Curate").click()
+    _text(page, re.compile(r"^(done|failed|cancelled)")).wait_for()
     (job,) = app.curation.conversions()
     assert job["state"] == "done", job
     stats = app.curation.stats("datasets", "demos")
@@ -111,7 +131,9 @@ def test_curate_convert_and_train(app: App, page: Any) -> None:
     button(page, "Start training").click()
     _text(page, re.compile(r"step \d+/12")).wait_for(timeout=120_000)
     screenshot(page, "train-running")
-    _text(page, re.compile(r"^finished · step 12/12")).wait_for(timeout=600_000)
+    away(page, lambda: all(j.status != "running" for j in app.jobs.jobs()), 600)
+    page.get_by_role("tab", name="Train").click()
+    _text(page, re.compile(r"^finished · step 12/12")).wait_for()
     (run,) = app.jobs.jobs()
     assert run.status == "finished" and app.jobs.checkpoints(run.name)
     screenshot(page, "train-finished")

@@ -113,6 +113,21 @@ class CurateTab:
         self.convert.on_click(lambda _: self._do(self.start_conversion))
         self._seen = self._fingerprint()
         self.load_sources()
+        self._follow_latest_conversion()
+
+    def _follow_latest_conversion(self) -> None:
+        """A tab opened (or reloaded) during a conversion follows it; after one, it says how it ended."""
+        latest = next(iter(self.curation.conversions()), None)
+        if latest is None:
+            return
+        if latest["state"] in ("starting", "running"):
+            self.job = str(latest["id"])
+            self.c_progress.visible = True
+            self.c_status.content = f"converting into `{latest['dataset']}` ..."
+        elif latest["state"] == "done":
+            self.c_status.content = f"**done**: {latest.get('summary', '')}"
+        else:
+            self.c_status.content = f"**{latest['state']}**: {latest.get('error') or ''}"
 
     # ---- helpers --------------------------------------------------------------------------------------------
     def _do(self, action: Any) -> None:
