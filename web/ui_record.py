@@ -162,6 +162,7 @@ class RecordTab:
                     viser.uplot.Series(label="fz x100", stroke="#2f9e44"),
                 ),
                 title="virtual force (last 10 s)",
+                scales={"x": {"time": False}},  # seconds relative to now, not dates
                 aspect=2.2,
             )
             self.rezero = gui.add_button(
