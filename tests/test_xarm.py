@@ -626,3 +626,36 @@ def test_the_apps_target_input_drives_the_real_arm_within_the_same_limits(
     assert np.max(np.abs(np.diff(np.array(sent), axis=0))) <= arm_config.max_joint_step_rad + 1e-9
     assert tcp[-1][1] - tcp[0][1] > 0.05  # and it did move toward the target
     assert all(DEFAULT_WORKSPACE.contains(p) for p in tcp)
+
+
+def test_an_arm_fault_while_recording_ends_the_episode_kept_and_marked(
+    box: FakeController, tmp_path: Path
+) -> None:
+    from collect.recorder.recorder import RecorderSettings
+    from collect.session import wait_until_live
+    from dataset.episode import read_episode
+    from web.paths import DataRoot
+    from web.record import RecordSession, Setup
+
+    path = tmp_path / "rig.toml"
+    path.write_text(RIG_TOML.replace('type = "scripted"', 'type = "target"\nautopilot = false'))
+    settings = RecorderSettings(min_free_bytes=1 << 20, planned_margin=0, reserve_bytes=1 << 20)
+    with RecordSession(
+        DataRoot(tmp_path / "data"), RigConfig.from_toml(path), settings=settings, setup=Setup(countdown_s=0)
+    ) as s:
+        wait_until_live(s.rig)
+        assert s.claim("tab")
+        s.start("tab")
+        assert wait_for(lambda: s.status().counts.get("arm", 0) > 20)
+        box.inject_error(31)  # collision current: the controller stops the arm, the rig engages its stop
+
+        def reviewed() -> bool:
+            s.tick()
+            return s.status().state == "review"
+
+        assert wait_for(reviewed, timeout_s=10.0)
+        review = s.status().review
+        assert review is not None and review.stop_reason == "device_error"
+        assert "the rig stopped the arm" in review.notes and "collision" in review.notes.lower()
+        episode = s.keep("tab")
+    assert read_episode(episode).outcome["stop_reason"] == "device_error"

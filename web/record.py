@@ -385,6 +385,11 @@ class RecordSession:
                     self._finish(
                         Outcome(stop_reason="device_error", notes=silence_note(self.rig, silent, who="app"))
                     )
+                elif self.rig.stopped:  # the rig stopped the arm itself (an arm fault, a lost teleop input)
+                    details = "; ".join(f"{role}: {err}" for role, err in self.rig.errors.items())
+                    note = "[app] the rig stopped the arm" + (f" ({details})" if details else "")
+                    self._finish(Outcome(stop_reason="device_error", notes=note))
+                    self._changed(f"EMERGENCY STOP by the rig: {details or 'see Devices'}")
                 elif self.recorder.elapsed_s() >= self._setup.max_seconds:
                     self._finish(Outcome(stop_reason="completed", notes="[app] reached the maximum length"))
             elif self._state == "reset" and now >= self._deadline:
