@@ -12,7 +12,6 @@ from __future__ import annotations
 import contextlib
 import ctypes.util
 import grp
-import itertools
 import os
 import shutil
 import threading
@@ -237,9 +236,11 @@ def check_disk(report: Report, data: Path, streams: list[StreamInfo]) -> None:
 
 # ---- rates -------------------------------------------------------------------------------------------------
 def measure(device: Any, seconds: float) -> Rate:
-    """Read an opened device for `seconds`; its rate from the capture times, its drops from counter gaps."""
+    """Read an opened device for `seconds`; rate and drops as the recorder's diagnostics measure them."""
+    from collect.recorder.diagnostics import StreamAccumulator
+
     info = device.streams()[0]
-    stamps: list[tuple[int, int]] = []
+    acc = StreamAccumulator.from_info(info)
     deadline = time.monotonic() + seconds
     error = ""
     while time.monotonic() < deadline:
@@ -247,17 +248,12 @@ def measure(device: Any, seconds: float) -> Rate:
             sample = device.read(timeout_s=min(1.0, max(0.05, deadline - time.monotonic())))
         except DeviceError as e:
             error = str(e)
-            if not stamps:
+            if not len(acc):
                 break
             continue
-        stamps.append((sample.stamp.capture_ns, sample.stamp.seq))
-    rate = None
-    dropped = 0
-    if len(stamps) >= 2:
-        span = (stamps[-1][0] - stamps[0][0]) / 1e9
-        rate = (len(stamps) - 1) / span if span > 0 else None
-        dropped = sum(max(0, b[1] - a[1] - 1) for a, b in itertools.pairwise(stamps))
-    return Rate(info.name, info.rate_hz, rate, len(stamps), dropped, error)
+        acc.add(sample.stamp.capture_ns, sample.stamp.receive_ns, sample.stamp.seq)
+    stats = acc.stats()
+    return Rate(info.name, info.rate_hz, stats.achieved_hz, stats.count, stats.dropped, error)
 
 
 def measure_rates(report: Report, devices: dict[str, Device], seconds: float, *, named: bool) -> None:

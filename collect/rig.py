@@ -197,6 +197,10 @@ class Rig:
         self.errors.pop("teleop", None)
         self.teleop_enabled.set()
 
+    def error_summary(self) -> str:
+        """Every device's current error, "role: words; role: words" ("" when all is well)."""
+        return "; ".join(f"{role}: {err}" for role, err in self.errors.items())
+
     @property
     def stopped(self) -> bool:
         return not self.teleop_enabled.is_set()

@@ -6,6 +6,7 @@ or its MCAP has no footer) is recovered, so an interrupted session never leaves 
 
 from __future__ import annotations
 
+import contextlib
 import getpass
 import time
 import uuid
@@ -17,7 +18,7 @@ from typing import Protocol, runtime_checkable
 from collect import __version__
 from collect.clock import now_ns
 from collect.config import RigConfig
-from collect.devices import DeviceError, Frame, device_notes
+from collect.devices import DeviceError, device_notes
 from collect.files import folder_lock, write_json_atomic
 from collect.recorder.episode import (
     EpisodeInfo,
@@ -29,7 +30,7 @@ from collect.recorder.episode import (
 from collect.recorder.recorder import EpisodeResult, Recorder, RecorderSettings
 from collect.recorder.recover import RecoveryError, RecoveryReport, is_complete, recover
 from collect.rig import Rig
-from collect.tactile_reference import SessionReferences
+from collect.tactile_reference import SessionReferences, capture_frame
 
 
 @runtime_checkable
@@ -184,18 +185,10 @@ def _session_references(plan: SessionPlan, rig: Rig, log: Callable[[str], None])
 
 def _store_tactile_reference(rig: Rig, recorder: Recorder, streams: list[str]) -> None:
     """The first tactile frame after the episode starts, stored as the calibration reference (the scene was
-    just reset, the gripper is open: nothing touches the gel)."""
-    for stream in rig.streams():
-        if stream.name not in streams:
-            continue
-        first = rig.latest(stream.name)
-        deadline = time.monotonic() + 1.0
-        while time.monotonic() < deadline:
-            sample = rig.latest(stream.name)
-            if isinstance(sample, Frame) and sample is not first:
-                recorder.write_reference(stream.name, sample)
-                break
-            time.sleep(0.005)
+    just reset, the gripper is open: nothing touches the gel). A silent stream stores none."""
+    for stream in streams:
+        with contextlib.suppress(DeviceError):
+            recorder.write_reference(stream, capture_frame(rig, stream, timeout_s=1.0))
 
 
 SILENT_STREAM_S = 2.0  # a stream silent this long during a recording stops the episode (kept, marked)
@@ -216,7 +209,7 @@ def silent_streams(rig: Rig, timeout_s: float = SILENT_STREAM_S) -> list[str]:
 
 def silence_note(rig: Rig, silent: list[str], *, who: str = "recorder") -> str:
     """Why an episode stopped early on silent streams, with each device's own error when it has one."""
-    details = "; ".join(f"{role}: {err}" for role, err in rig.errors.items())
+    details = rig.error_summary()
     return f"[{who}] no data from {', '.join(silent)} for {SILENT_STREAM_S:g} s" + (
         f" ({details})" if details else ""
     )
@@ -231,7 +224,7 @@ def wait_until_live(rig: Rig, timeout_s: float = 10.0) -> None:
             return
         time.sleep(0.02)
     silent = [name for name in streams if rig.latest(name) is None]
-    details = "; ".join(f"{role}: {err}" for role, err in rig.errors.items())
+    details = rig.error_summary()
     raise DeviceError(
         f"no data from {', '.join(silent)} after {timeout_s:.0f} s" + (f" ({details})" if details else "")
     )

@@ -386,7 +386,7 @@ class RecordSession:
                         Outcome(stop_reason="device_error", notes=silence_note(self.rig, silent, who="app"))
                     )
                 elif self.rig.stopped:  # the rig stopped the arm itself (an arm fault, a lost teleop input)
-                    details = "; ".join(f"{role}: {err}" for role, err in self.rig.errors.items())
+                    details = self.rig.error_summary()
                     note = "[app] the rig stopped the arm" + (f" ({details})" if details else "")
                     self._finish(Outcome(stop_reason="device_error", notes=note))
                     self._changed(f"EMERGENCY STOP by the rig: {details or 'see Devices'}")
