@@ -145,6 +145,8 @@ def test_a_second_tab_watches_and_a_reload_shows_the_recording(app: App, page: A
     watcher = open_app(browser, app.url)
     _text(watcher, "Watching").wait_for()
     assert button(watcher, "Start").is_disabled()
+    # Chromium runs no animation frames in a background tab, and a click on one waits for them
+    page.bring_to_front()
     button(page, "Start").click()
     _text(watcher, REC).wait_for()  # the watcher sees the recording the other tab started
     page.reload()
