@@ -1,10 +1,22 @@
-"""The simulated world and scripted operator: a full pick and place, contact only while gripping."""
+"""The simulated world and scripted operator: a full pick and place, contact only while gripping, and a
+fragile chip that a hard grasp crushes and a light one drops."""
 
 import numpy as np
+import pytest
 
-from collect.sim.state import GRIPPER_OPEN
+from collect.config import ScriptedTeleopConfig
+from collect.geometry import rot_z
+from collect.sim.state import GRIPPER_MM_PER_UNIT, GRIPPER_OPEN, WorldSnapshot
 from collect.sim.tactile import GelSightRenderer
-from collect.sim.teleop import simulate
+from collect.sim.teleop import GRASP_Z, TOOL_DOWN, simulate
+from collect.sim.world import (
+    CHIP_SIZE,
+    CRUSH_SQUEEZE_MM,
+    CRUSHED_CHIP_SIZE,
+    LIFT_CLEARANCE_M,
+    SLIP_MM_PER_G,
+    SimWorld,
+)
 
 
 def test_scripted_pick_and_place_succeeds_with_contact_only_while_gripping() -> None:
@@ -62,10 +74,11 @@ def test_emergency_stop_holds_the_arm_until_resumed() -> None:
     from collect.sim.world import SimWorld
 
     world = SimWorld(seed=0)
-    arm = SimArm("arm", SimArmConfig(), world)
-    target = HOME_JOINTS + np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0])
+    # a slow arm and a target within one command's Cartesian step (~7 mm at the TCP): stopped mid-motion
+    arm = SimArm("arm", SimArmConfig(max_joint_speed=0.2), world)
+    target = HOME_JOINTS + np.array([0.02, 0.0, 0.0, 0.0, 0.0, 0.0])
     assert arm.command_joints(target) is not None
-    world.step_for_test(0.1)
+    world.step_for_test(0.05)
     moving = world.snapshot().joints.copy()
     arm.stop()
     assert arm.command_joints(target) is None  # rejected while stopped
@@ -74,3 +87,121 @@ def test_emergency_stop_holds_the_arm_until_resumed() -> None:
     arm.resume()
     assert arm.command_joints(target) is not None
     np.testing.assert_allclose(world.step_for_test(1.0).joints, target, atol=1e-6)
+
+
+# ---- the fragile chip -------------------------------------------------------------------------------------
+
+
+def _scripted(squeeze: float, seed: int) -> list[tuple[WorldSnapshot, str]]:
+    config = ScriptedTeleopConfig(grasp_squeeze=squeeze)
+    return [(snap, command.meta["phase"]) for snap, command in simulate(12.0, seed=seed, config=config)]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_scripted_grasp_is_gentle_enough_and_firm_enough(seed: int) -> None:
+    run = _scripted(ScriptedTeleopConfig().grasp_squeeze, seed)
+    assert not any(snap.chip_crushed or snap.chip_dropped for snap, _ in run)
+    assert [snap.outcome for snap, _ in run[:5]] == [None] * 5
+    assert run[-1][0].outcome == "success"
+    assert run[-1][0].chip_size == CHIP_SIZE
+
+
+def test_a_full_close_crushes_the_chip_for_the_rest_of_the_episode() -> None:
+    # squeezing the chip's whole width: the gripper commanded to 0 on the 35 mm chip, as the app's `G` key does
+    run = _scripted(350.0, seed=0)
+    crushed = [i for i, (snap, _) in enumerate(run) if snap.chip_crushed]
+    assert crushed and run[crushed[0]][1] == "grasp"  # at the first contact
+    assert all(snap.chip_crushed and snap.outcome == "crushed" for snap, _ in run[crushed[0] :])
+    assert run[crushed[0]][0].chip_size == CRUSHED_CHIP_SIZE  # it lies flattened
+    final = run[-1][0]
+    # carried to the plate and let go there all the same: a crushed chip is never a success
+    assert not final.chip_grasped
+    assert np.linalg.norm(final.chip_pose[:2, 3] - final.plate_position[:2]) < final.plate_radius
+    assert final.outcome == "crushed"
+
+
+def test_a_barely_touching_grasp_drops_the_chip_once_lifted() -> None:
+    run = _scripted(3.0, seed=0)  # 0.3 mm past contact: holds ~0.4 g, less than the chip's own weight
+    grasping = [snap for snap, phase in run if phase == "grasp"]
+    # touching it on the table is no drop: the table carries it
+    assert any(snap.chip_grasped for snap in grasping)
+    assert all(snap.outcome is None for snap in grasping)
+    dropped = [i for i, (snap, _) in enumerate(run) if snap.chip_dropped]
+    assert dropped and run[dropped[0]][1] == "lift"
+    after = [snap for snap, _ in run[dropped[0] :]]
+    assert all(snap.outcome == "dropped" and not snap.chip_grasped and snap.contact is None for snap in after)
+    # it fell back onto the table: the fingers, still around it, slide over it and do not take hold again
+    assert after[-1].chip_pose[2, 3] == pytest.approx(CHIP_SIZE[2] / 2)
+    lifted = max(snap.chip_pose[2, 3] for snap, _ in run)
+    assert lifted < CHIP_SIZE[2] / 2 + LIFT_CLEARANCE_M + 0.002
+
+
+def _grip(world: SimWorld, squeeze_units: float) -> WorldSnapshot:
+    """Put the TCP on the chip, tool down and yawed to it, and close to its width minus `squeeze_units`."""
+    chip = world.snapshot().chip_pose
+    rotation = rot_z(float(np.arctan2(chip[1, 0], chip[0, 0]))) @ TOOL_DOWN
+    world.set_joint_target(world.solve_pose(np.array([chip[0, 3], chip[1, 3], GRASP_Z]), rotation))
+    world.step_for_test(3.0)
+    width = CHIP_SIZE[1] * 1e3 / GRIPPER_MM_PER_UNIT
+    world.set_gripper_target(width - squeeze_units)
+    return world.step_for_test(0.8)
+
+
+def _lift(world: SimWorld, height: float) -> WorldSnapshot:
+    """Raise the TCP by `height` at 6 cm/s, in 30 Hz steps as an operator would (no jerk on the chip)."""
+    tcp = world.snapshot().tcp_pose
+    steps = round(height / 0.002)
+    for k in range(1, steps + 1):
+        world.set_joint_target(world.solve_pose(tcp[:3, 3] + [0.0, 0.0, height * k / steps], tcp[:3, :3]))
+        world.step_for_test(0.03)
+    return world.step_for_test(0.5)
+
+
+def test_crush_and_slip_thresholds_and_a_new_scene_resets_them() -> None:
+    world = SimWorld(seed=3)
+    gentle = _grip(world, (CRUSH_SQUEEZE_MM - 0.5) / GRIPPER_MM_PER_UNIT)  # just under the crush limit
+    assert gentle.chip_grasped and not gentle.chip_crushed and world.task_outcome() is None
+    world.place_scene()
+    hard = _grip(world, (CRUSH_SQUEEZE_MM + 0.5) / GRIPPER_MM_PER_UNIT)  # just over it
+    assert hard.chip_crushed and world.task_outcome() == "crushed"
+    assert hard.chip_size == CRUSHED_CHIP_SIZE
+
+    world.place_scene()
+    fresh = world.snapshot()
+    assert not fresh.chip_crushed and not fresh.chip_dropped and fresh.chip_size == CHIP_SIZE
+    assert world.task_outcome() is None
+    # a grip that holds well over the chip's weight keeps it; one under it lets it slip out
+    assert _grip(world, 3.0 * SLIP_MM_PER_G / GRIPPER_MM_PER_UNIT).chip_grasped
+    firm = _lift(world, 0.05)
+    assert firm.chip_grasped and firm.chip_pose[2, 3] > 0.04
+    assert world.task_outcome() is None
+
+    world.place_scene()
+    touching = _grip(world, 0.5 * SLIP_MM_PER_G / GRIPPER_MM_PER_UNIT)
+    assert touching.chip_grasped and not touching.chip_dropped  # resting on the table: held, not dropped
+    slipped = _lift(world, 0.05)
+    assert slipped.chip_dropped and not slipped.chip_grasped and world.task_outcome() == "dropped"
+    world.place_scene()
+    assert not world.snapshot().chip_dropped and world.task_outcome() is None
+
+
+def test_a_crushed_chip_looks_crushed() -> None:
+    from collect.sim.render import CHIP_COLOR, CameraModel, SceneRenderer, front_camera_pose
+
+    chip = np.eye(4)
+    chip[:3, 3] = (0.45, 0.05, 0.003)
+    renderer = SceneRenderer(CameraModel.d455_color(320, 240), static_camera=True)
+    pose = front_camera_pose()
+    joints = np.array([0.0, -0.452, -0.819, 0.0, 1.27, 0.0])
+    whole = renderer.render(WorldSnapshot.posed(joints, gripper=850.0, chip_pose=chip), pose)
+    crushed_snap = WorldSnapshot.posed(joints, gripper=850.0, chip_pose=chip, chip_crushed=True)
+    crushed = renderer.render(crushed_snap, pose)
+    np.testing.assert_array_equal(crushed, renderer.render(crushed_snap, pose))  # deterministic
+
+    def orange(img: np.ndarray) -> int:
+        hue = np.array(CHIP_COLOR) / max(CHIP_COLOR)
+        rgb = img.astype(float) / np.maximum(img.max(axis=2, keepdims=True), 1)
+        return int((np.abs(rgb - hue).max(axis=2) < 0.12).sum())
+
+    assert orange(whole) > 20
+    assert orange(crushed) == 0

@@ -54,6 +54,7 @@ FINGER_GREY: Rgb = (150, 153, 158)
 PAD_RUBBER: Rgb = (34, 34, 36)
 CAMERA_BLACK: Rgb = (44, 44, 48)
 CHIP_ORANGE: Rgb = (255, 112, 18)
+CHIP_CRUSHED: Rgb = (96, 84, 76)  # the sim's chip once squeezed too hard, as collect.sim.render has it
 PLATE_WHITE: Rgb = (238, 240, 244)
 TABLE_WOOD: Rgb = (196, 170, 132)
 MAT_GREEN: Rgb = (44, 96, 76)
@@ -427,7 +428,7 @@ class ArmScene:
         self._plate = scene.add_cylinder(
             self._name("plate"), radius=0.09, height=_PLATE_HEIGHT, color=PLATE_WHITE, visible=False
         )
-        self._objects: tuple[np.ndarray, tuple[float, float, float], np.ndarray, float] | None = None
+        self._objects: tuple[np.ndarray, tuple[float, float, float], np.ndarray, float, bool] | None = None
 
     def _add_target(self) -> None:
         home = tcp_pose(HOME_JOINTS)
@@ -483,10 +484,12 @@ class ArmScene:
         chip_size: tuple[float, float, float],
         plate_position: np.ndarray,
         plate_radius: float,
+        *,
+        crushed: bool = False,
     ) -> None:
-        """Show the chip (box of `chip_size` m at `chip_pose` 4x4, its centre) and the plate (disc of
-        `plate_radius` m whose bottom centre is `plate_position` (3,)), both in the base frame, as in
-        `collect.sim.state.WorldSnapshot`. Sends nothing when nothing changed."""
+        """Show the chip (box of `chip_size` m at `chip_pose` 4x4, its centre; greyed when `crushed`) and the
+        plate (disc of `plate_radius` m whose bottom centre is `plate_position` (3,)), both in the base frame,
+        as in `collect.sim.state.WorldSnapshot`. Sends nothing when nothing changed."""
         pose = np.array(chip_pose, dtype=float)
         size = (float(chip_size[0]), float(chip_size[1]), float(chip_size[2]))
         plate = np.array(plate_position, dtype=float)
@@ -504,14 +507,18 @@ class ArmScene:
                 and last[1] == size
                 and np.array_equal(last[2], plate)
                 and last[3] == radius
+                and last[4] == crushed
             ):
                 return
-            self._objects = (pose, size, plate, radius)
+            self._objects = (pose, size, plate, radius, crushed)
             with self._server.atomic():
                 self._chip.position = pose[:3, 3]
                 self._chip.wxyz = _wxyz(pose[:3, :3])
                 if tuple(self._chip.dimensions) != size:
                     self._chip.dimensions = size
+                color = CHIP_CRUSHED if crushed else CHIP_ORANGE
+                if tuple(self._chip.color) != color:
+                    self._chip.color = color
                 self._plate.position = plate + np.array([0.0, 0.0, _PLATE_HEIGHT / 2.0])
                 if self._plate.radius != radius:
                     self._plate.radius = radius

@@ -26,7 +26,7 @@ NUDGE_M = 0.01  # one key press moves the target this far
 KEYS = (
     "**Keys** &nbsp; `Space` start / stop &nbsp; `Esc` emergency stop &nbsp; `1` success &nbsp; `2` failure "
     "&nbsp; `K` keep &nbsp; `D` discard &nbsp; arrows move x/y &nbsp; `PgUp`/`PgDn` up/down &nbsp; `G` gripper "
-    "&nbsp; `T` take control"
+    "(a full close crushes the sim's fragile chip: the slider grips gently) &nbsp; `T` take control"
 )
 
 

@@ -293,7 +293,8 @@ class SimArm(_SimDevice):
             return None
         if self._free_drive:
             return np.array(joints, dtype=float)  # nothing is sent: the measured joints are the action
-        q = limit_joint_step(self.world.snapshot().joints, joints)
+        # joint targets (a policy's actions) meet the same per-command TCP step as pose commands
+        q = limit_joint_step(self.world.snapshot().joints, joints, max_step_m=self.config.max_step_m)
         self.world.set_joint_target(q)
         return q
 

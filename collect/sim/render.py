@@ -36,6 +36,7 @@ FINGER_DARK = (150.0, 153.0, 158.0)
 PAD_RUBBER = (34.0, 34.0, 36.0)
 CAMERA_BLACK = (44.0, 44.0, 48.0)
 CHIP_COLOR = (255.0, 112.0, 18.0)
+CHIP_CRUSHED_COLOR = (96.0, 84.0, 76.0)  # a crushed chip turns dull grey-brown: the failure shows on video
 PLATE_COLOR = (238.0, 240.0, 244.0)
 PLATE_WELL = (208.0, 216.0, 228.0)
 TABLE_WOOD = (196.0, 170.0, 132.0)
@@ -429,7 +430,7 @@ def _static_geometry(plate_position: np.ndarray, plate_radius: float) -> tuple[_
     return under.build(), over.build()
 
 
-def _dynamic_geometry() -> _Geometry:
+def _dynamic_geometry(chip_color: Rgb = CHIP_COLOR) -> _Geometry:
     """The arm, gripper, wrist camera and chip. Frames: 0 base, 1-6 links, 7/8 left/right finger (at the finger
     joint), 9 the chip (scaled to its size). The knuckles stay inside the palm's box: not drawn."""
     g = _Builder()
@@ -463,7 +464,7 @@ def _dynamic_geometry() -> _Geometry:
     for frame, side in ((7, 1.0), (8, -1.0)):
         g.box(frame, (0, -side * 0.017, 0.022), (0.011, 0.009, 0.039), FINGER_DARK)
         g.box(frame, (0, -side * (_PAD_INSET + 0.0015), 0.04), (0.0105, 0.0015, 0.019), PAD_RUBBER)
-    g.box(9, (0, 0, 0), (0.5, 0.5, 0.5), CHIP_COLOR)
+    g.box(9, (0, 0, 0), (0.5, 0.5, 0.5), chip_color)
     return g.build()
 
 
@@ -527,6 +528,7 @@ class SceneRenderer:
         self.static_camera = static_camera
         self.shadows = shadows
         self._dynamic = _dynamic_geometry()
+        self._dynamic_crushed = _dynamic_geometry(CHIP_CRUSHED_COLOR)  # the same faces, the chip darkened
         self._floor = np.empty((camera.height, camera.width, 3), dtype=np.uint8)
         self._floor[:] = np.array(FLOOR, dtype=np.uint8)
         self._scene_key: bytes | None = None
@@ -549,10 +551,11 @@ class SceneRenderer:
             img = self._floor.copy()
             self._scene.draw(img, view, aa=False)
         scaled, rigid = _scene_frames(snapshot)
-        pts, normals, anchors = self._dynamic.posed(scaled, rigid)
+        dynamic = self._dynamic_crushed if snapshot.chip_crushed else self._dynamic
+        pts, normals, anchors = dynamic.posed(scaled, rigid)
         if self.shadows:
             self._draw_shadows(img, view, pts)
-        _draw_faces(img, view, self._dynamic, pts, normals, anchors)
+        _draw_faces(img, view, dynamic, pts, normals, anchors)
         return img
 
     def _cached_layer(self, scene: _StaticScene, pose: np.ndarray, key: bytes) -> np.ndarray:

@@ -122,20 +122,21 @@ class ScriptedTeleop:
         )
 
     def succeeded(self) -> bool:
-        """Ground truth: the chip rests on the plate and the gripper has let go of it."""
-        snap = self.world.snapshot()
-        xy = snap.chip_pose[:2, 3]
-        return (not snap.chip_grasped) and float(
-            np.linalg.norm(xy - snap.plate_position[:2])
-        ) < snap.plate_radius
+        """Ground truth: the chip rests intact on the plate and the gripper has let go of it."""
+        return self.world.task_outcome() == "success"
+
+    def task_outcome(self) -> str | None:
+        """The sim's verdict so far: "success", "crushed", "dropped", or None while undecided."""
+        return self.world.task_outcome()
 
 
 def simulate(
-    seconds: float, *, seed: int = 0, rate_hz: float = 30.0
+    seconds: float, *, seed: int = 0, rate_hz: float = 30.0, config: ScriptedTeleopConfig | None = None
 ) -> Iterator[tuple[WorldSnapshot, TeleopCommand]]:
     """Run one scripted episode synchronously, without threads or clocks (for tests and benchmarks).
 
     Yields the world and the operator's command at each control tick; physics runs at its own 100 Hz inside.
+    `config` changes the operator (say, a grasp squeeze that crushes or drops the chip).
     """
     from collect.config import ScriptedTeleopConfig, SimArmConfig, SimGripperConfig
     from collect.sim.devices import SimArm, SimGripper
@@ -144,7 +145,7 @@ def simulate(
     world = SimWorld(seed=seed)
     arm = SimArm("arm", SimArmConfig(), world)
     gripper = SimGripper("gripper", SimGripperConfig(), world)
-    operator = ScriptedTeleop("teleop", ScriptedTeleopConfig(), world)
+    operator = ScriptedTeleop("teleop", config or ScriptedTeleopConfig(), world)
     operator.on_episode_start(0, seed)
     for k in range(round(seconds * rate_hz)):
         snap = world.step_for_test(1.0 / rate_hz)

@@ -1,5 +1,9 @@
 """The simulated tabletop: an xArm6 with its gripper, a fragile chip to pick and a plate to place it on.
 
+The chip is fragile and smooth: squeezed more than CRUSH_SQUEEZE_MM past first contact it is crushed, and a grip
+too light for the load it carries (its weight plus its inertia) lets it slip out and fall. `task_outcome()`
+judges an episode from that ground truth, for the scripted operator and for policy evaluation.
+
 One physics thread steps the world at 100 Hz against absolute deadlines; the simulated devices only read
 immutable `WorldSnapshot`s (swapped atomically), so cameras, tactile sensor and arm stream never contend for
 more than a pointer. Devices `acquire()` the world when they open and `release()` it when they close; the
@@ -21,11 +25,13 @@ from collect.kinematics import (
     link_poses,
     tcp_pose,
 )
-from collect.sim.state import GRIPPER_MM_PER_UNIT, GRIPPER_OPEN, TactileContact, WorldSnapshot
+from collect.sim.state import GRIPPER_MM_PER_UNIT, GRIPPER_OPEN, Outcome, TactileContact, WorldSnapshot
 
 PHYSICS_HZ = 100.0
 CHIP_SIZE = (0.050, 0.035, 0.006)  # m: the chip is gripped across its 35 mm side
+CRUSHED_CHIP_SIZE = (0.052, 0.035, 0.0025)  # m: a crushed chip lies flattened (and the renderers darken it)
 PLATE_RADIUS = 0.06
+PLATE_TOP = 0.004  # m: where a chip put on the plate rests its bottom face
 # the span of the finger pad that maps onto the gel image (the gel itself is ~19 x 14 mm; objects held off the
 # pad's centre press it off-centre, but stay on the image)
 GEL_WIDTH_M = 0.032
@@ -33,6 +39,17 @@ GEL_HEIGHT_M = 0.024
 PRESS_MM_PER_SQUEEZE_MM = 0.25  # gel press depth per mm of gripper closing commanded past first contact
 MAX_PRESS_MM = 1.5
 SHEAR_MM_PER_G = 0.15  # tangential gel displacement per 1 g of load on the chip
+# The chip breaks when the fingers are commanded this far past first contact. The scripted operator squeezes
+# 4 mm (grasp_squeeze 40 units) and a slider grasp a few mm, far below; the app's `G` key closes fully, 35 mm
+# past contact on the 35 mm chip, far above: only a careless grasp crushes it, and any full close does.
+CRUSH_SQUEEZE_MM = 10.0
+# Friction grip: the load (in g, the chip's weight = 1 g at rest) the fingers hold grows with the squeeze,
+# 0.8 mm per g. 4 mm holds 5 g, several times the ~1-2 g a carry at 0.12 m/s puts on it; below 0.8 mm (barely
+# touching) the grip cannot even carry the chip's weight, so it slips out as soon as it is lifted.
+SLIP_MM_PER_G = 0.8
+# A chip less than this above where it would rest is still carried by the table (or the plate), so a light
+# touch on a resting chip, or the first millimetres of a lift, never count as a slip.
+LIFT_CLEARANCE_M = 0.002
 
 
 class SimWorld:
@@ -57,6 +74,9 @@ class SimWorld:
         self._plate = np.zeros(3)
         self._tcp_velocity = np.zeros(3)
         self._tcp_accel = np.zeros(3)
+        self._crushed = False
+        self._dropped = False  # the chip slipped out of the fingers and fell off the plate
+        self._regrip_blocked = False  # a slipped chip slides along the pads: no hold until the fingers open
         self._halted = False
         self._snapshot: WorldSnapshot
         self.place_scene()
@@ -83,6 +103,12 @@ class SimWorld:
     # ---- what devices read -----------------------------------------------------------------------------
     def snapshot(self) -> WorldSnapshot:
         return self._snapshot
+
+    def task_outcome(self) -> Outcome | None:
+        """The episode's verdict from ground truth (see `WorldSnapshot.outcome`): "crushed" or "dropped" from
+        the step it happens until the next `place_scene` (terminal failures), "success" while the chip rests
+        released and intact on the plate, None while undecided."""
+        return self._snapshot.outcome
 
     def wait_for_step(self, after_ns: int, timeout_s: float) -> WorldSnapshot | None:
         """Block until a physics step newer than `after_ns` is published; None on timeout."""
@@ -136,6 +162,7 @@ class SimWorld:
             self._velocities = np.zeros(6)
             self._gripper = self._gripper_target = GRIPPER_OPEN
             self._grasp_offset = None
+            self._crushed = self._dropped = self._regrip_blocked = False
             self._chip = transform(rot_z(yaw), [chip_xy[0], chip_xy[1], CHIP_SIZE[2] / 2])
             self._plate = np.array([plate_xy[0], plate_xy[1], 0.0])
             self._halted = False
@@ -169,9 +196,11 @@ class SimWorld:
         extent = self._chip_width_between_fingers(tcp)
         width_units = None if extent is None else extent * 1e3 / GRIPPER_MM_PER_UNIT
         held = self._grasp_offset is not None
+        if self._regrip_blocked and (width_units is None or self._gripper_target > self._gripper):
+            self._regrip_blocked = False  # the fingers open, or the chip is out of their reach
         direction = np.sign(self._gripper_target - self._gripper)
         self._gripper += direction * min(abs(self._gripper_target - self._gripper), self.gripper_speed * dt)
-        if width_units is not None and self._gripper <= width_units:
+        if width_units is not None and self._gripper <= width_units and not self._regrip_blocked:
             # the fingers stop on the chip: the commanded squeeze past contact presses the gel
             self._gripper = width_units
             if not held:
@@ -180,11 +209,24 @@ class SimWorld:
         if held and self._gripper_target > _or(width_units, self._gripper) + 10.0:
             self._release(tcp)
             held = False
-        if held:
-            assert self._grasp_offset is not None
-            self._chip = tcp @ self._grasp_offset
-            return self._contact(tcp, _or(width_units, self._gripper))
-        return None
+        if not held:
+            return None
+        assert self._grasp_offset is not None
+        self._chip = tcp @ self._grasp_offset
+        width = _or(width_units, self._gripper)
+        squeeze_mm = max(0.0, (width - self._gripper_target) * GRIPPER_MM_PER_UNIT)
+        if squeeze_mm > CRUSH_SQUEEZE_MM:
+            self._crushed = True  # for good: it stays crushed (and in the fingers) until the next scene
+        # load on the chip, in g: gravity plus its inertia, expressed in the tool frame (x, z span the pad)
+        load_tool = tcp[:3, :3].T @ ((np.array([0.0, 0.0, -9.81]) - self._tcp_accel) / 9.81)
+        if self._lifted() and float(np.linalg.norm(load_tool)) > squeeze_mm / SLIP_MM_PER_G:
+            # the grip cannot carry the load: the chip slides out and falls, as if let go
+            self._release(tcp)
+            self._regrip_blocked = True
+            if not self._on_plate():
+                self._dropped = True
+            return None
+        return self._contact(squeeze_mm, load_tool)
 
     def _chip_width_between_fingers(self, tcp: np.ndarray) -> float | None:
         """The chip's extent along the fingers' closing axis if it sits between the pads, else None."""
@@ -202,17 +244,24 @@ class SimWorld:
         self._grasp_offset = None
         # drop onto the plate or the table, keeping the chip's heading
         xy = self._chip[:2, 3]
-        on_plate = np.linalg.norm(xy - self._plate[:2]) < PLATE_RADIUS
-        z = CHIP_SIZE[2] / 2 + (0.004 if on_plate else 0.0)
         yaw = float(np.arctan2(self._chip[1, 0], self._chip[0, 0]))
-        self._chip = transform(rot_z(yaw), [xy[0], xy[1], z])
+        self._chip = transform(rot_z(yaw), [xy[0], xy[1], self._rest_z()])
 
-    def _contact(self, tcp: np.ndarray, width_units: float) -> TactileContact:
-        squeeze_mm = max(0.0, (width_units - self._gripper_target) * GRIPPER_MM_PER_UNIT)
+    def _chip_size(self) -> tuple[float, float, float]:
+        return CRUSHED_CHIP_SIZE if self._crushed else CHIP_SIZE
+
+    def _on_plate(self) -> bool:
+        return float(np.linalg.norm(self._chip[:2, 3] - self._plate[:2])) < PLATE_RADIUS
+
+    def _rest_z(self) -> float:
+        """Height of the chip's centre were it lying where it is now: on the plate or on the table."""
+        return self._chip_size()[2] / 2 + (PLATE_TOP if self._on_plate() else 0.0)
+
+    def _lifted(self) -> bool:
+        return float(self._chip[2, 3]) > self._rest_z() + LIFT_CLEARANCE_M
+
+    def _contact(self, squeeze_mm: float, load_tool: np.ndarray) -> TactileContact:
         depth = min(MAX_PRESS_MM, 0.08 + PRESS_MM_PER_SQUEEZE_MM * squeeze_mm)
-        # load on the gel: gravity plus the chip's inertia, expressed in the tool frame (x, z span the pad)
-        load = (np.array([0.0, 0.0, -9.81]) - self._tcp_accel) / 9.81
-        load_tool = tcp[:3, :3].T @ load
         shear = (SHEAR_MM_PER_G * float(load_tool[0]), SHEAR_MM_PER_G * float(load_tool[2]))
         assert self._grasp_offset is not None
         cx, _, cz = self._grasp_offset[:3, 3]
@@ -229,8 +278,10 @@ class SimWorld:
             gripper_position=float(self._gripper),
             gripper_target=float(self._gripper_target),
             chip_pose=self._chip.copy(),
-            chip_size=CHIP_SIZE,
+            chip_size=self._chip_size(),
             chip_grasped=self._grasp_offset is not None,
+            chip_crushed=self._crushed,
+            chip_dropped=self._dropped,
             plate_position=self._plate.copy(),
             plate_radius=PLATE_RADIUS,
             contact=contact,
