@@ -94,6 +94,7 @@ class Rig:
         self._stack = contextlib.ExitStack()
         self.teleop_enabled = threading.Event()
         self.teleop_enabled.set()
+        self._driver: TeleopInput | None = None  # drives the arm instead of the teleop input (a policy)
 
     # ---- lifecycle ----------------------------------------------------------------------------------------
     def __enter__(self) -> Rig:
@@ -197,6 +198,27 @@ class Rig:
         self.errors.pop("teleop", None)
         self.teleop_enabled.set()
 
+    def drive(self, driver: TeleopInput | None) -> None:
+        """Let `driver` (a policy's pilot) command the arm in place of the teleop input, from the next control
+        tick, through the same arm limits; None hands the arm back to the teleop input, which holds where the
+        arm is (never heads back to a target it had before)."""
+        teleop = self.devices.get("teleop")
+        if driver is None and self._driver is not None:
+            if isinstance(teleop, Holdable):
+                teleop.hold()
+            grip = (
+                self._latest.get(self.devices["gripper"].streams()[0].name)
+                if "gripper" in self.devices
+                else None
+            )
+            if isinstance(teleop, GripperInput) and isinstance(grip, GripperState):
+                teleop.set_gripper(grip.target)  # keep what the policy holds in the gripper
+        self._driver = driver
+
+    @property
+    def driver(self) -> TeleopInput | None:
+        return self._driver
+
     def error_summary(self) -> str:
         """Every device's current error, "role: words; role: words" ("" when all is well)."""
         return "; ".join(f"{role}: {err}" for role, err in self.errors.items())
@@ -250,8 +272,9 @@ class Rig:
             if not isinstance(state, ArmState) or not self.teleop_enabled.is_set():
                 continue
             grip = self._latest.get(grip_stream)
+            source = self._driver or teleop
             try:
-                command = teleop.next_command(
+                command = source.next_command(
                     state, grip if isinstance(grip, GripperState) else None, now_ns()
                 )
                 if command is None:
@@ -263,7 +286,7 @@ class Rig:
                 if gripper is not None:
                     gripper.command(command.gripper)
             except Exception as e:  # losing the input must never leave the arm moving
-                self.errors["teleop"] = f"teleop failed ({e}); the arm was stopped"
+                self.errors["teleop"] = f"{source.name} failed ({e}); the arm was stopped"
                 self.emergency_stop()
                 continue
             self._publish(teleop_stream, replace(command, sent_joints=sent))

@@ -116,7 +116,7 @@ def _record(
     with Rig(rig_config) as rig, Recorder(rig.streams(), settings) as recorder:
         rig.subscribe(recorder.sink)
         wait_until_live(rig)
-        references = _session_references(plan, rig, log)
+        references = session_references(plan.out, rig, log, calibrate=plan.calibrate_tactile)
         judge = next((d for d in rig.devices.values() if isinstance(d, GroundTruth)), None)
         for index in range(plan.episodes):
             rig.start_episode(index, seed=plan.seed * 100_003 + index)
@@ -152,7 +152,7 @@ def _record(
             success = judge.succeeded() if judge is not None else None
             result = recorder.stop(Outcome(success=success, stop_reason=reason, notes=notes))
             results.append(result)
-            log(_episode_summary(result, rig.errors, device_notes(rig.devices)))
+            log(episode_summary(result, rig.errors, device_notes(rig.devices)))
             if reason == "interrupted":
                 raise KeyboardInterrupt
             if result.outcome.stop_reason in ("disk_full", "write_error", "device_error"):
@@ -162,11 +162,13 @@ def _record(
                 time.sleep(plan.reset_seconds)
 
 
-def _session_references(plan: SessionPlan, rig: Rig, log: Callable[[str], None]) -> SessionReferences:
+def session_references(
+    out: Path, rig: Rig, log: Callable[[str], None], *, calibrate: bool = False
+) -> SessionReferences:
     """The recording set's no-contact tactile references: captured now with `calibrate_tactile` (nothing may
     touch the gel), else the ones stored with the set (if they fit this rig's devices); warnings are logged."""
-    references = SessionReferences(plan.out, rig)
-    if plan.calibrate_tactile and references.streams:
+    references = SessionReferences(out, rig)
+    if calibrate and references.streams:
         try:
             for reference in references.capture(timeout_s=2.0):
                 log(
@@ -177,7 +179,7 @@ def _session_references(plan: SessionPlan, rig: Rig, log: Callable[[str], None])
             log(f"warning: {e}; each episode stores its first tactile frame instead")
     else:
         for name, reference in references.usable().items():
-            log(f"using the {name} reference stored with {plan.out}, {reference.describe()}")
+            log(f"using the {name} reference stored with {out}, {reference.describe()}")
     for problem in references.problems():
         log(f"warning: {problem}")
     return references
@@ -230,7 +232,7 @@ def wait_until_live(rig: Rig, timeout_s: float = 10.0) -> None:
     )
 
 
-def _episode_summary(
+def episode_summary(
     result: EpisodeResult, errors: dict[str, str], notes: dict[str, list[str]] | None = None
 ) -> str:
     label = {None: "unlabelled", True: "success", False: "failure"}[result.outcome.success]

@@ -126,9 +126,10 @@ class TargetTeleop:
             self._gripper = float(np.clip(value, *GRIPPER_RANGE))
 
     def hold(self) -> None:
-        """Drop the target: the arm stays where it is commanded now (the input was lost or released)."""
+        """Drop the target: the arm holds where it is measured at the next tick (the input was released, a stop
+        cleared, or a policy drove the arm since this input last commanded it)."""
         with self._lock:
-            self._target_p, self._target_r = self._command_p, self._command_r
+            self._target_p = self._target_r = self._command_p = self._command_r = None
 
     def target(self) -> tuple[np.ndarray, np.ndarray, float] | None:
         """(position, rotation, gripper) the arm is heading to, or None before the first control tick."""
@@ -148,6 +149,10 @@ class TargetTeleop:
     def ground_truth(self) -> bool | None:
         """Whether the sim's task succeeded (None on a real rig: the operator says)."""
         return None if self._scripted is None else self._scripted.succeeded()
+
+    def task_outcome(self) -> str | None:
+        """The sim's verdict so far ("success", "crushed", "dropped" or None; always None on a real rig)."""
+        return None if self._scripted is None else self._scripted.world.task_outcome()
 
     @property
     def phase(self) -> str:

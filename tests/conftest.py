@@ -24,3 +24,18 @@ def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
         [r.path for r in results], root / "ds", ConvertOptions(workers=1, on_gap="drop-span", min_span_s=0.5)
     )
     return root / "ds"
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoints(tiny_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A `tiny` stage-I run and the stage-II run initialised from it, two steps each on the sim demos."""
+    import dataclasses
+
+    from train.config import preset
+    from train.loop import train
+
+    out = tmp_path_factory.mktemp("policy")
+    base = dataclasses.replace(preset("tiny"), dataset=tiny_dataset, steps=2, checkpoint_every=2)
+    s1 = train(dataclasses.replace(base, out=out / "s1"), log=lambda line: None)
+    s2 = train(dataclasses.replace(base, out=out / "s2", stage=2, init=out / "s1"), log=lambda line: None)
+    return s1, s2

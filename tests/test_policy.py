@@ -2,24 +2,17 @@
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from train.config import preset
-from train.loop import train
 from train.policy import LocalPolicy, Observation, PolicyServer, RemotePolicy
 
 
 @pytest.fixture(scope="module")
-def checkpoints(tiny_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    out = tmp_path_factory.mktemp("policy")
-    base = dataclasses.replace(preset("tiny"), dataset=tiny_dataset, steps=2, checkpoint_every=2)
-    s1 = train(dataclasses.replace(base, out=out / "s1"), log=lambda line: None)
-    s2 = train(dataclasses.replace(base, out=out / "s2", stage=2, init=out / "s1"), log=lambda line: None)
-    return s1, s2
+def checkpoints(tiny_checkpoints: tuple[Path, Path]) -> tuple[Path, Path]:
+    return tiny_checkpoints
 
 
 def observation(frames: int) -> Observation:

@@ -347,8 +347,10 @@ def test_target_teleop_turns_at_a_bounded_rate_and_holds() -> None:
     assert command is not None
     angle = np.arccos(np.clip((np.trace(command.tcp_rotation @ down.T) - 1) / 2, -1, 1))
     assert angle == pytest.approx(1.5 / 30, rel=1e-6)
-    teleop.hold()
-    held = teleop.next_command(_arm(p), None, 0)
-    assert held is not None and np.allclose(held.tcp_rotation, command.tcp_rotation)
+    teleop.hold()  # the arm holds where it is measured, not where the last command was heading
+    held = teleop.next_command(_arm(p + 0.01), None, 0)
+    assert (
+        held is not None and np.allclose(held.tcp_rotation, down) and np.allclose(held.tcp_position, p + 0.01)
+    )
     teleop.set_gripper(2000)
     assert teleop.target() is not None and teleop.target()[2] == 850  # type: ignore[index]

@@ -36,10 +36,8 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
+from train.checkpoints import CHECKPOINTS, LATEST, resolve_checkpoint
 from train.config import TrainConfig
-
-CHECKPOINTS = "checkpoints"
-LATEST = "latest"
 
 
 def cache_folder(config: TrainConfig) -> Path:
@@ -140,22 +138,6 @@ def save_checkpoint(
     for old in sorted(p for p in root.glob("step_*") if p.is_dir())[:-keep]:
         shutil.rmtree(old, ignore_errors=True)
     return final
-
-
-def resolve_checkpoint(path: Path) -> Path:
-    """A checkpoint folder from a run folder, its checkpoints/ folder, `.../latest`, or the folder itself."""
-    path = Path(path)
-    for candidate in (path, path / CHECKPOINTS):
-        pointer = candidate / LATEST
-        if pointer.is_file():
-            return candidate / pointer.read_text().strip()
-    if path.name == LATEST and path.is_file():
-        return path.parent / path.read_text().strip()
-    if (path / "model.safetensors").is_file():
-        return path
-    raise FileNotFoundError(
-        f"no checkpoint at {path}: expected a run folder or checkpoints/step_N with model.safetensors"
-    )
 
 
 def read_checkpoint(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:

@@ -23,7 +23,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -43,7 +43,35 @@ class Chunk:
     latency_s: float = 0.0  # time the policy took to produce it
 
 
+@dataclass(frozen=True)
+class PolicySpec:
+    """What a policy needs to be given: which views, how many memory frames how far apart; and who it is."""
+
+    views: tuple[str, ...]  # the image streams of an observation (backbone views, then tactile if late-fused)
+    memory_frames: int
+    memory_stride: int  # control ticks between memory frames
+    horizon: int  # actions per chunk
+    checkpoint: str  # the checkpoint's identity (`<run>/step_NNNNNN`), recorded with every trial
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PolicySpec:
+        return cls(
+            views=tuple(str(v) for v in data["views"]),
+            memory_frames=int(data["memory_frames"]),
+            memory_stride=int(data["memory_stride"]),
+            horizon=int(data["horizon"]),
+            checkpoint=str(data["checkpoint"]),
+        )
+
+
+@runtime_checkable
 class Policy(Protocol):
+    @property
+    def spec(self) -> PolicySpec: ...
+
     def predict(self, observation: Observation) -> Chunk: ...
 
 
@@ -62,8 +90,9 @@ class LocalPolicy:
     ) -> None:
         import torch
 
+        from train.checkpoints import checkpoint_identity, resolve_checkpoint
         from train.data import CaptionCache, Normalizer
-        from train.loop import config_from_dict, read_checkpoint, resolve_checkpoint
+        from train.loop import config_from_dict, read_checkpoint
         from train.model import VTAM
         from train.vae import load_vae
 
@@ -90,6 +119,17 @@ class LocalPolicy:
         if config.data.tactile_at_action_head:
             views.append("tactile")
         self.views = views
+        self._spec = PolicySpec(
+            views=tuple(views),
+            memory_frames=config.data.memory_frames,
+            memory_stride=config.data.memory_stride,
+            horizon=config.data.action_horizon,
+            checkpoint=checkpoint_identity(folder),
+        )
+
+    @property
+    def spec(self) -> PolicySpec:
+        return self._spec
 
     def predict(self, observation: Observation) -> Chunk:
         import torch
@@ -197,6 +237,9 @@ class PolicyServer:
         async for message in websocket:
             try:
                 request = decode_message(message)
+                if request.get("describe"):
+                    await websocket.send(encode_message({"spec": self.policy.spec.to_dict()}))
+                    continue
                 observation = Observation(
                     images=request["images"], state=request["state"], task=str(request.get("task", ""))
                 )
@@ -246,8 +289,24 @@ class RemotePolicy:
     def __init__(self, url: str, *, timeout_s: float = 10.0) -> None:
         from websockets.sync.client import connect
 
-        self._ws = connect(url, max_size=64 << 20, open_timeout=timeout_s)
+        try:
+            self._ws = connect(url, max_size=64 << 20, open_timeout=timeout_s)
+        except (OSError, TimeoutError) as e:
+            raise ConnectionError(
+                f"cannot reach the policy server at {url} ({e}); start it with `vtam serve-policy` there"
+            ) from e
         self.timeout_s = timeout_s
+        self._ws.send(encode_message({"describe": True}))
+        reply = decode_message(self._ws.recv(timeout=timeout_s))  # type: ignore[arg-type]
+        if "spec" not in reply:
+            raise RuntimeError(
+                f"the policy server at {url} did not describe its policy: {reply.get('error')}"
+            )
+        self._spec = PolicySpec.from_dict(reply["spec"])
+
+    @property
+    def spec(self) -> PolicySpec:
+        return self._spec
 
     def predict(self, observation: Observation) -> Chunk:
         t0 = time.perf_counter()

@@ -4,6 +4,8 @@ vtam app --port P --data DIR                                the browser app on t
 vtam record --out DIR --episodes N --seconds S --task NAME   record N episodes on the (simulated) rig
 vtam record --recover FILE                                  repair a truncated episode in place
 vtam doctor [--rig rig.toml]                                what hardware is connected, and what to fix
+vtam eval --checkpoint RUN --trials N                       score a trained policy on the (simulated) rig
+vtam serve-policy --checkpoint RUN --port P                 serve a policy to `vtam eval` / the app
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from typing import Annotated, Literal
 import tyro
 
 from vtam.episodes import Episodes
+from vtam.evaluate import Eval, ServePolicy
 
 
 @dataclass
@@ -374,6 +377,8 @@ Command = (
     | Annotated[View, tyro.conf.subcommand("view")]
     | Annotated[Train, tyro.conf.subcommand("train")]
     | Annotated[Doctor, tyro.conf.subcommand("doctor")]
+    | Annotated[Eval, tyro.conf.subcommand("eval")]
+    | Annotated[ServePolicy, tyro.conf.subcommand("serve-policy")]
 )
 
 
@@ -381,5 +386,6 @@ def main(argv: list[str] | None = None) -> None:
     args = sys.argv[1:] if argv is None else argv
     if args[:1] == ["train"]:
         sys.exit(train_main(args[1:]))
-    command: App | Record | Convert | Episodes | View | Doctor = tyro.cli(Command, args=args, prog="vtam")  # type: ignore[assignment]
+    command: App | Record | Convert | Episodes | View | Doctor | Eval | ServePolicy
+    command = tyro.cli(Command, args=args, prog="vtam")  # type: ignore[assignment]
     sys.exit(command.run())

@@ -32,12 +32,12 @@ from pathlib import Path
 from typing import Any, Literal
 
 from collect.files import write_json_atomic
+from train.checkpoints import CHECKPOINTS, LATEST
 from web.paths import DataRoot, check_name
 
 PRESETS = ("tiny", "small", "paper", "vision-only", "late-fusion", "no-force-reg")  # train.config.PRESETS
 TRAINER = (sys.executable, "-m", "vtam", "train")
 JOB_FILE, EXIT_FILE, LOG_FILE, METRICS_FILE = "job.json", "exit.json", "train.log", "metrics.jsonl"
-CHECKPOINTS, LATEST = "checkpoints", "latest"
 STEP_RE = re.compile(r"^step_(\d+)$")
 INTERRUPTED = 130  # `vtam train` after Ctrl-C (SIGINT): a checkpoint was saved
 # flags the job sets itself; extra arguments may override anything else (e.g. --optim.lr)

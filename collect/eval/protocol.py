@@ -1,0 +1,317 @@
+"""The evaluation protocol: N trials per task, each recorded like a demonstration and scored.
+
+Every trial starts from a fresh scene (on the sim rig: the chip and plate placed from the trial's own seed, the
+arm home; on a real rig the operator resets the scene and says when), then the policy drives the arm through a
+`Pilot` until the sim decides (success, crushed, dropped), the time limit passes, or the operator stops it. The
+episode file is a normal recording with `extra.kind = "eval"`, the checkpoint's identity, the trial's seed and
+the ablation label, so `collect.eval.results` rebuilds the table from the folder at any time and the trials can
+be reviewed, relabelled and converted like any other episode.
+"""
+
+from __future__ import annotations
+
+import getpass
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from collect import __version__
+from collect.clock import now_ns
+from collect.config import RigConfig
+from collect.devices import Frame, Sample, TeleopCommand, device_notes
+from collect.eval.results import results, to_csv, to_markdown, trials_from_folders
+from collect.eval.rollout import Pilot, PilotStats
+from collect.files import folder_lock, write_text_atomic
+from collect.recorder.episode import EpisodeInfo, Outcome, episode_stem
+from collect.recorder.recorder import EpisodeResult, Recorder, RecorderSettings
+from collect.rig import Rig
+from collect.session import (
+    episode_summary,
+    recover_folder,
+    session_references,
+    silence_note,
+    silent_streams,
+    wait_until_live,
+)
+from collect.tactile_reference import SessionReferences
+from train.policy import Policy
+
+TERMINAL = ("success", "crushed", "dropped")
+EVAL_SEED = 1_000_000  # trial seeds start here, well away from the seeds demonstrations are recorded with
+
+
+@runtime_checkable
+class Verdict(Protocol):
+    """A device that knows how the task went (the simulator): "success", "crushed", "dropped" or None."""
+
+    def task_outcome(self) -> str | None: ...
+
+
+@dataclass(frozen=True)
+class EvalTask:
+    name: str = "pick_place_chip"
+    instruction: str = "pick up the chip and place it on the plate"
+
+
+@dataclass
+class EvalPlan:
+    out: Path
+    tasks: tuple[EvalTask, ...] = (EvalTask(),)
+    trials: int = 20  # per task, as the paper's table 2
+    seconds: float = 40.0  # a trial that has not ended by then stops (undecided on the sim: a failure)
+    seed: int = EVAL_SEED  # trial k of the session gets scene seed `seed + k`
+    label: str = ""  # an ablation's name, shown beside the checkpoint in the tables
+    replan_s: float = 1.0  # how often the policy is asked for a new chunk
+    settle_s: float = 0.5  # recording continues this long after the sim's verdict
+    operator: str = field(default_factory=getpass.getuser)
+    calibrate_tactile: bool = False
+
+
+@dataclass
+class TrialResult:
+    episode: EpisodeResult
+    task: str
+    seed: int
+    verdict: str | None  # the sim's ("success", "crushed", "dropped") or None on a real rig / undecided
+    stats: PilotStats
+    limited: int  # actions the arm's safety limits changed (joint limits, step, workspace)
+
+    @property
+    def success(self) -> bool | None:
+        return self.episode.outcome.success
+
+
+class TrialControl:
+    """What the operator can do while trials run, from any thread: pause the policy, take over, stop."""
+
+    def __init__(self) -> None:
+        self._stop = threading.Event()
+        self._abort = threading.Event()
+        self.reason = ""
+
+    def stop_trial(self, reason: str = "stopped by the operator") -> None:
+        self.reason = reason
+        self._stop.set()
+
+    def abort(self) -> None:
+        """Stop the trial and the session."""
+        self._abort.set()
+        self.stop_trial("the evaluation was stopped")
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    @property
+    def aborted(self) -> bool:
+        return self._abort.is_set()
+
+    def next_trial(self) -> None:
+        self._stop.clear()
+        self.reason = ""
+
+
+def run_evaluation(
+    plan: EvalPlan,
+    policy: Policy | Callable[[Rig], Policy],
+    rig_config: RigConfig | None = None,
+    settings: RecorderSettings | None = None,
+    *,
+    ask: Callable[[int, EvalTask], bool | None] | None = None,
+    ready: Callable[[int, EvalTask], None] | None = None,
+    control: TrialControl | None = None,
+    on_trial: Callable[[TrialResult], None] | None = None,
+    log: Callable[[str], None] = print,
+) -> list[TrialResult]:
+    """Run `plan.trials` trials of every task with `policy` and write the tables into `plan.out`.
+
+    `ready(k, task)` is called before trial k (a real rig's operator resets the scene); `ask(k, task)` labels a
+    trial the sim cannot judge (None leaves it pending); `control` pauses, stops a trial or the session.
+    `policy` may also be a function of the opened rig (the sim's oracle policy reads its world).
+    """
+    if plan.trials < 1:
+        raise ValueError(f"trials must be at least 1, got {plan.trials}")
+    rig_config = rig_config or RigConfig(seed=plan.seed)
+    control = control or TrialControl()
+    done: list[TrialResult] = []
+    with folder_lock(plan.out, what="evaluation"):
+        recover_folder(plan.out, log=log)
+        with Rig(rig_config) as rig, Recorder(rig.streams(), settings) as recorder:
+            rig.subscribe(recorder.sink)
+            wait_until_live(rig)
+            references = session_references(plan.out, rig, log, calibrate=plan.calibrate_tactile)
+            verdict = next((d for d in rig.devices.values() if isinstance(d, Verdict)), None)
+            driver = policy if isinstance(policy, Policy) else policy(rig)
+            pilot = Pilot(driver, driver.spec, _frames(rig), task="", replan_s=plan.replan_s)
+            try:
+                k = 0
+                for task in plan.tasks:
+                    for trial in range(plan.trials):
+                        if control.aborted:
+                            break
+                        if ready is not None:
+                            ready(k, task)
+                        result = _trial(
+                            plan,
+                            task,
+                            trial,
+                            plan.seed + k,
+                            rig,
+                            recorder,
+                            pilot,
+                            verdict,
+                            references,
+                            control,
+                            ask,
+                            log,
+                            rig_config,
+                        )
+                        k += 1
+                        done.append(result)
+                        if on_trial is not None:
+                            on_trial(result)
+                        if result.episode.outcome.stop_reason in ("disk_full", "write_error", "device_error"):
+                            log("stopping the evaluation: " + result.episode.outcome.notes.splitlines()[-1])
+                            control.abort()
+            finally:
+                rig.drive(None)
+                pilot.close()
+    write_tables(plan.out)
+    return done
+
+
+def _frames(rig: Rig) -> Callable[[str], Frame | None]:
+    def latest(stream: str) -> Frame | None:
+        sample = rig.latest(stream)
+        return sample if isinstance(sample, Frame) else None
+
+    return latest
+
+
+def _trial(
+    plan: EvalPlan,
+    task: EvalTask,
+    trial: int,
+    seed: int,
+    rig: Rig,
+    recorder: Recorder,
+    pilot: Pilot,
+    verdict: Verdict | None,
+    references: SessionReferences,
+    control: TrialControl,
+    ask: Callable[[int, EvalTask], bool | None] | None,
+    log: Callable[[str], None],
+    rig_config: RigConfig,
+) -> TrialResult:
+    control.next_trial()
+    rig.start_episode(trial, seed=seed)  # the sim places a new scene from the seed and sends the arm home
+    if rig.stopped:
+        rig.resume()
+    pilot.reset()
+    pilot.task = task.instruction
+    limited = LimitCounter()
+    rig.subscribe(limited)
+    start = now_ns()
+    path = plan.out / f"{episode_stem(task.name, start, trial)}.mcap"
+    info = EpisodeInfo(
+        episode_id=uuid.uuid4().hex,
+        task=task.name,
+        instruction=task.instruction,
+        operator=plan.operator,
+        rig=rig_config.to_dict(),
+        software_version=__version__,
+        start_time_ns=start,
+        extra=trial_extra(
+            pilot.spec.checkpoint, trial=trial, seed=seed, label=plan.label, replan_s=plan.replan_s
+        ),
+    )
+    info.extra.update(references.episode_extra())
+    recorder.start(path, info, planned_seconds=plan.seconds, calibrations=rig.calibrations())
+    references.write_into(recorder)
+    log(f"[trial {trial + 1}/{plan.trials}] {task.name}: {pilot.spec.checkpoint} drives, seed {seed}")
+    rig.drive(pilot)
+    reason, notes, decided = "completed", "", None
+    decided_at: float | None = None
+    try:
+        deadline = time.monotonic() + plan.seconds
+        while time.monotonic() < deadline and recorder.failure is None:
+            time.sleep(0.02)
+            if control.stopping:
+                reason, notes = "stopped", f"[eval] {control.reason}"
+                break
+            if pilot.error is not None or (rig.stopped and rig.driver is pilot):
+                reason = "device_error" if "arm" in rig.errors else "stopped"
+                notes = f"[eval] the arm was stopped: {rig.error_summary() or pilot.error}"
+                break
+            silent = silent_streams(rig)
+            if silent:
+                reason, notes = "device_error", silence_note(rig, silent, who="eval")
+                break
+            if verdict is not None and decided is None:
+                decided = verdict.task_outcome()
+                if decided in TERMINAL:
+                    decided_at = time.monotonic()
+            if decided_at is not None and time.monotonic() - decided_at >= plan.settle_s:
+                break
+    except KeyboardInterrupt:
+        reason, notes = "interrupted", "[eval] interrupted"
+        control.abort()
+    finally:
+        rig.drive(None)  # the operator's input holds the arm where the policy left it
+        rig.unsubscribe(limited)
+    if verdict is not None and decided is None:
+        decided = verdict.task_outcome()
+    stats = pilot.stats
+    summary = trial_notes(stats, limited.count, decided, sim=verdict is not None)
+    notes = "\n".join(n for n in (notes, summary) if n)
+    success: bool | None = (decided == "success") if verdict is not None else None
+    if success is None and ask is not None and reason not in ("interrupted", "device_error"):
+        success = ask(trial, task)  # the recording runs on while the operator answers; the arm holds
+    result = recorder.stop(Outcome(success=success, stop_reason=reason, notes=notes))
+    log(episode_summary(result, rig.errors, device_notes(rig.devices)))
+    return TrialResult(result, task.name, seed, decided, stats, limited.count)
+
+
+def trial_extra(
+    checkpoint: str, *, trial: int, seed: int, label: str = "", replan_s: float = 1.0
+) -> dict[str, str]:
+    """What marks an episode as an evaluation trial (`EpisodeInfo.extra`; `results` reads it back)."""
+    extra = {"kind": "eval", "checkpoint": checkpoint, "trial": str(trial), "seed": str(seed)}
+    extra["replan_s"] = f"{replan_s:g}"
+    if label:
+        extra["label"] = label
+    return extra
+
+
+def trial_notes(stats: PilotStats, limited: int, verdict: str | None, *, sim: bool) -> str:
+    """The line every trial's outcome notes end with: the policy's figures and the sim's verdict."""
+    summary = f"[eval] {stats.summary()}; {limited} actions limited by the arm's safety limits"
+    return summary + (f"; sim: {verdict or 'not placed in time'}" if sim else "")
+
+
+class LimitCounter:
+    """Counts the policy's actions that the arm driver changed before sending (a safety limit engaged)."""
+
+    def __init__(self) -> None:
+        self.count = 0
+
+    def __call__(self, stream: str, sample: Sample) -> None:
+        if isinstance(sample, TeleopCommand) and sample.source == "policy" and sample.joints is not None:
+            sent = sample.sent_joints
+            if sent is None or not np.allclose(sent, sample.joints, atol=1e-6):
+                self.count += 1
+
+
+def write_tables(folder: Path) -> tuple[Path, Path]:
+    """results.md and results.csv of every evaluation trial in `folder`, rebuilt from the sidecars."""
+    rows = results(trials_from_folders([folder]))
+    md, csv = folder / "results.md", folder / "results.csv"
+    write_text_atomic(md, to_markdown(rows))
+    write_text_atomic(csv, to_csv(rows))
+    return md, csv

@@ -1,0 +1,190 @@
+"""`vtam eval` (run a stage-II policy on the rig for N trials per task and score it) and `vtam serve-policy`."""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from collect.eval.protocol import EVAL_SEED
+
+
+@dataclass
+class Eval:
+    """Evaluate a trained policy: N trials per task on the (simulated) rig, each recorded like a demonstration
+    and scored; the table (successes / trials with Wilson 95% intervals, checkpoints side by side) is printed
+    and written to <out>/results.md and results.csv.
+
+    `vtam eval --checkpoint runs/s2 --trials 20` runs the policy here; `--policy-url ws://gpu-box:8765` uses
+    `vtam serve-policy` elsewhere. On the sim rig the simulator judges each trial; with --rig the operator
+    resets the scene before each trial and labels it after. `vtam eval --results DIR...` only prints the table.
+    """
+
+    checkpoint: Path | None = None
+    """A stage-II checkpoint: a run folder (its latest checkpoint) or one checkpoints/step_N folder."""
+    policy_url: str | None = None
+    """Instead of --checkpoint: the websocket URL of a policy server (`vtam serve-policy`)."""
+    out: Path = Path("recordings/eval")
+    """Folder the trials go into (the app's Evaluate view uses data/recordings/eval)."""
+    trials: int = 20
+    """Trials per task (the paper reports 20)."""
+    seconds: float = 40.0
+    """Time limit of one trial."""
+    task: str = "pick_place_chip"
+    """Task name, recorded in every trial."""
+    instruction: str = "pick up the chip and place it on the plate"
+    """The language instruction the policy is conditioned on."""
+    label: str = ""
+    """An ablation's name, shown beside the checkpoint in the tables."""
+    rig: Path | None = None
+    """A rig TOML file naming the devices (default: the built-in simulated rig)."""
+    seed: int = EVAL_SEED
+    """Trial k uses scene seed seed + k (the sim places the chip and plate from it)."""
+    replan_s: float = 1.0
+    """How often the policy is asked for a new chunk (it holds 54 actions, 1.8 s)."""
+    device: str = "cpu"
+    """With --checkpoint: where the model runs (cpu, cuda, cuda:1)."""
+    denoise_steps: int = 10
+    """Denoising steps of the action expert per chunk."""
+    results: tuple[Path, ...] = ()
+    """Instead of running trials: print the table of the trials recorded in these folders."""
+
+    def run(self) -> int:
+        from collect.config import ConfigError, RigConfig
+        from collect.devices import DeviceError
+        from collect.eval.protocol import EvalPlan, EvalTask, run_evaluation
+        from collect.eval.results import results, to_markdown, trials_from_folders
+        from collect.files import FolderLockedError
+        from collect.recorder.recorder import RecorderError
+
+        if self.results:
+            missing = [str(p) for p in self.results if not p.is_dir()]
+            if missing:
+                print(f"error: no such folder: {', '.join(missing)}", file=sys.stderr)
+                return 2
+            rows = results(trials_from_folders(list(self.results)))
+            if not rows:
+                print("no evaluation trials in these folders", file=sys.stderr)
+                return 1
+            print(to_markdown(rows), end="")
+            return 0
+        if (self.checkpoint is None) == (self.policy_url is None):
+            print("error: name a policy: --checkpoint PATH or --policy-url ws://HOST:PORT", file=sys.stderr)
+            return 2
+        if self.trials < 1 or self.seconds <= 0 or self.replan_s <= 0:
+            print("error: --trials must be >= 1, --seconds and --replan-s > 0", file=sys.stderr)
+            return 2
+        try:
+            rig = RigConfig.from_toml(self.rig) if self.rig is not None else RigConfig(seed=self.seed)
+            policy = self._policy()
+        except (ConfigError, FileNotFoundError, ValueError, ConnectionError, RuntimeError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        real = self.rig is not None
+        plan = EvalPlan(
+            out=self.out,
+            tasks=(EvalTask(self.task, self.instruction),),
+            trials=self.trials,
+            seconds=self.seconds,
+            seed=self.seed,
+            label=self.label,
+            replan_s=self.replan_s,
+        )
+        print(f"evaluating {policy.spec.checkpoint}: {self.trials} trials of {self.task} into {self.out}")
+        try:
+            done = run_evaluation(
+                plan,
+                policy,
+                rig,
+                ask=_ask if real else None,
+                ready=_ready if real else None,
+                on_trial=lambda r: print(_trial_line(r)),
+            )
+        except (ConfigError, DeviceError, RecorderError, FolderLockedError, OSError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print("interrupted: the trial in progress was kept", file=sys.stderr)
+            return 130
+        finally:
+            close = getattr(policy, "close", None)
+            if close is not None:
+                close()
+        print()
+        print(to_markdown(results(trials_from_folders([self.out]))), end="")
+        print(f"tables: {self.out / 'results.md'}, {self.out / 'results.csv'}")
+        return 0 if len(done) == self.trials else 1
+
+    def _policy(self) -> Any:
+        if self.policy_url is not None:
+            from train.policy import RemotePolicy
+
+            return RemotePolicy(self.policy_url)
+        from train.policy import LocalPolicy
+
+        assert self.checkpoint is not None
+        return LocalPolicy(self.checkpoint, device=self.device, denoise_steps=self.denoise_steps)
+
+
+def _trial_line(result: Any) -> str:
+    label = {None: "unlabelled", True: "success", False: "failure"}[result.success]
+    verdict = f" (sim: {result.verdict})" if result.verdict else ""
+    return f"trial seed {result.seed}: {label}{verdict}; {result.stats.summary()}"
+
+
+def _ready(k: int, task: Any) -> None:
+    input(f"trial {k + 1}: reset the scene for {task.name!r}, then press Enter to let the policy drive ")
+
+
+def _ask(k: int, task: Any) -> bool | None:
+    while True:
+        answer = input(f"trial {k + 1}: did it succeed? [y/n, Enter leaves it unlabelled] ").strip().lower()
+        if answer in ("y", "yes"):
+            return True
+        if answer in ("n", "no"):
+            return False
+        if answer == "":
+            return None
+
+
+@dataclass
+class ServePolicy:
+    """Serve a stage-II checkpoint over a websocket, for `vtam eval --policy-url` and the app's Evaluate view
+    (run it on the GPU box; the rig's machine needs no torch)."""
+
+    checkpoint: Path
+    """A stage-II checkpoint: a run folder (its latest checkpoint) or one checkpoints/step_N folder."""
+    host: str = "127.0.0.1"
+    """Interface to bind; anything but loopback serves the policy to the network."""
+    port: int = 8765
+    """Port to listen on (0: any free one, printed)."""
+    device: str = "cpu"
+    """Where the model runs (cpu, cuda, cuda:1)."""
+    denoise_steps: int = 10
+    """Denoising steps of the action expert per chunk."""
+
+    def run(self) -> int:
+        from train.policy import LocalPolicy, PolicyServer
+
+        try:
+            policy = LocalPolicy(self.checkpoint, device=self.device, denoise_steps=self.denoise_steps)
+            server = PolicyServer(policy, host=self.host, port=self.port).start()
+        except (FileNotFoundError, ValueError, RuntimeError, OSError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        # SIGTERM (how the app's Evaluate view and service managers stop it) ends it as cleanly as Ctrl-C
+        stop = threading.Event()
+        previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+        print(f"serving {policy.spec.checkpoint} at ws://{self.host}:{server.port}", flush=True)
+        try:
+            while not stop.wait(1.0):
+                pass
+        except KeyboardInterrupt:
+            pass
+        finally:
+            server.stop()
+            signal.signal(signal.SIGTERM, previous)
+        return 0
