@@ -46,7 +46,9 @@ def tiny_checkpoint(root: Path) -> Path:
         SessionPlan(out=root / "rec", episodes=2, seconds=3.0, seed=5), settings=settings, log=lambda s: None
     )
     convert(
-        [r.path for r in recorded], root / "ds", ConvertOptions(workers=1, on_gap="drop-span", min_span_s=0.5)
+        [r.path for r in recorded],
+        root / "ds",
+        ConvertOptions(workers=1, on_gap="drop-span", min_span_s=1.0, tolerance_ms=250.0),
     )
     base = dataclasses.replace(preset("tiny"), dataset=root / "ds", steps=2, checkpoint_every=2)
     train(dataclasses.replace(base, out=root / "s1"), log=lambda s: None)

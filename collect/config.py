@@ -318,3 +318,10 @@ def _device_from_table(table: dict[str, Any], *, key: str, source: str) -> Devic
         return cls(**kwargs)
     except ConfigError as e:
         raise ConfigError(f"{source}: {key}: {e}") from e
+
+
+def interactive_sim_rig(seed: int = 0) -> RigConfig:
+    """The simulated rig driven by the target input (the app's gizmo and keys), which holds the arm until told
+    otherwise; its scripted operator is the autopilot, and the judge of every episode."""
+    rig = RigConfig(seed=seed)
+    return dataclasses.replace(rig, devices={**rig.devices, "teleop": TargetTeleopConfig()})

@@ -150,6 +150,11 @@ class TargetTeleop:
         """Whether the sim's task succeeded (None on a real rig: the operator says)."""
         return None if self._scripted is None else self._scripted.succeeded()
 
+    @property
+    def can_judge(self) -> bool:
+        """Whether `task_outcome` knows the truth (on the sim rig)."""
+        return self._scripted is not None
+
     def task_outcome(self) -> str | None:
         """The sim's verdict so far ("success", "crushed", "dropped" or None; always None on a real rig)."""
         return None if self._scripted is None else self._scripted.world.task_outcome()

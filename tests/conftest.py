@@ -21,7 +21,9 @@ def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
         log=lambda line: None,
     )
     convert(
-        [r.path for r in results], root / "ds", ConvertOptions(workers=1, on_gap="drop-span", min_span_s=0.5)
+        [r.path for r in results],
+        root / "ds",
+        ConvertOptions(workers=1, on_gap="drop-span", min_span_s=1.0, tolerance_ms=250.0),
     )
     return root / "ds"
 

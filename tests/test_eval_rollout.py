@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from collect.devices import ArmState, Frame, GripperState, Stamp, TeleopCommand
-from collect.eval.protocol import EvalPlan, run_evaluation
+from collect.eval.protocol import EvalPlan, TrialControl, run_evaluation
 from collect.eval.results import results, trials_from_folders
 from collect.eval.rollout import FrameSource, Pilot, observation_state
 from collect.kinematics import DEFAULT_WORKSPACE, HOME_JOINTS, JOINT_LIMITS, tcp_pose
@@ -283,3 +283,49 @@ def test_a_succeeding_and_a_crushing_policy_give_the_expected_tables(tmp_path: P
         == "| task | sim-oracle/squeeze_40 (gentle) | sim-oracle/squeeze_250 (crushing) |"
     )
     assert "2/2 (100%, 95% CI 34-100%)" in table and "0/2 (0%, 95% CI 0-66%)" in table
+
+
+class Operator(TrialControl):
+    """Pauses the policy at 0.6 s, resumes it at 1.2 s and takes over at 1.8 s; notes who drove when."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.t0 = 0.0
+        self.done: set[str] = set()
+        self.sources: list[tuple[float, str]] = []
+
+    def attach(self, rig: Rig, pilot: Pilot) -> None:
+        super().attach(rig, pilot)
+        rig.subscribe(self._seen)
+
+    def _seen(self, stream: str, sample: object) -> None:
+        if isinstance(sample, TeleopCommand) and self.t0:
+            self.sources.append((time.monotonic() - self.t0, sample.source))
+
+    def poll(self) -> None:
+        now = time.monotonic()
+        if not self.t0:
+            self.t0 = now
+        for at, what in ((0.6, "pause"), (1.2, "resume"), (1.8, "take over")):
+            if now - self.t0 >= at and what not in self.done:
+                self.done.add(what)
+                if what == "take over":
+                    self.take_over()
+                else:
+                    self.toggle_pause()
+
+
+def test_the_operator_pauses_resumes_and_takes_over_mid_trial(tmp_path: Path) -> None:
+    operator = Operator()
+    plan = EvalPlan(out=tmp_path / "eval", trials=1, seconds=2.6)
+    (trial,) = run_evaluation(plan, Still(), settings=SETTINGS, control=operator, log=lambda line: None)
+
+    def sources(start: float, end: float) -> set[str]:
+        return {source for t, source in operator.sources if start <= t < end}
+
+    assert sources(0.2, 0.55) == {"policy"}
+    assert sources(0.7, 1.15) == set()  # paused: the arm holds its last target, nothing is commanded
+    assert sources(1.4, 1.75) == {"policy"}  # resumed with a fresh chunk
+    assert sources(1.9, 2.5) == {"web"}  # the app's target input holds the arm where the policy left it
+    assert "the operator took over" in trial.episode.outcome.notes
+    assert trial.episode.outcome.stop_reason == "completed"

@@ -18,6 +18,7 @@ per chunk; its per-layer states are reused by every denoising step of the action
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import threading
 import time
@@ -234,6 +235,12 @@ class PolicyServer:
         self._stop: asyncio.Event | None = None
 
     async def _handle(self, websocket: Any) -> None:
+        from websockets.exceptions import ConnectionClosed
+
+        with contextlib.suppress(ConnectionClosed):  # a client that goes away is not the server's error
+            await self._serve_client(websocket)
+
+    async def _serve_client(self, websocket: Any) -> None:
         async for message in websocket:
             try:
                 request = decode_message(message)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import signal
 import sys
 import threading
@@ -9,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from collect.eval.protocol import EVAL_SEED
+from collect.eval.protocol import EVAL_SEED, TrialControl
 
 
 @dataclass
@@ -53,7 +54,7 @@ class Eval:
     """Instead of running trials: print the table of the trials recorded in these folders."""
 
     def run(self) -> int:
-        from collect.config import ConfigError, RigConfig
+        from collect.config import ConfigError, RigConfig, interactive_sim_rig
         from collect.devices import DeviceError
         from collect.eval.protocol import EvalPlan, EvalTask, run_evaluation
         from collect.eval.results import results, to_markdown, trials_from_folders
@@ -78,7 +79,7 @@ class Eval:
             print("error: --trials must be >= 1, --seconds and --replan-s > 0", file=sys.stderr)
             return 2
         try:
-            rig = RigConfig.from_toml(self.rig) if self.rig is not None else RigConfig(seed=self.seed)
+            rig = RigConfig.from_toml(self.rig) if self.rig is not None else interactive_sim_rig(self.seed)
             policy = self._policy()
         except (ConfigError, FileNotFoundError, ValueError, ConnectionError, RuntimeError) as e:
             print(f"error: {e}", file=sys.stderr)
@@ -94,14 +95,18 @@ class Eval:
             replan_s=self.replan_s,
         )
         print(f"evaluating {policy.spec.checkpoint}: {self.trials} trials of {self.task} into {self.out}")
+        console = ConsoleControl() if real or sys.stdin.isatty() else None
+        if console is not None:
+            print(console.HELP)
         try:
             done = run_evaluation(
                 plan,
                 policy,
                 rig,
-                ask=_ask if real else None,
-                ready=_ready if real else None,
-                on_trial=lambda r: print(_trial_line(r)),
+                ask=console.ask if real and console is not None else None,
+                ready=console.ready if real and console is not None else None,
+                control=console,
+                on_trial=lambda r: print(_trial_line(r), flush=True),
             )
         except (ConfigError, DeviceError, RecorderError, FolderLockedError, OSError) as e:
             print(f"error: {e}", file=sys.stderr)
@@ -116,7 +121,7 @@ class Eval:
         print()
         print(to_markdown(results(trials_from_folders([self.out]))), end="")
         print(f"tables: {self.out / 'results.md'}, {self.out / 'results.csv'}")
-        return 0 if len(done) == self.trials else 1
+        return 0 if len(done) == self.trials and (console is None or not console.aborted) else 1
 
     def _policy(self) -> Any:
         if self.policy_url is not None:
@@ -135,19 +140,75 @@ def _trial_line(result: Any) -> str:
     return f"trial seed {result.seed}: {label}{verdict}; {result.stats.summary()}"
 
 
-def _ready(k: int, task: Any) -> None:
-    input(f"trial {k + 1}: reset the scene for {task.name!r}, then press Enter to let the policy drive ")
+class ConsoleControl(TrialControl):
+    """The terminal as the operator's panel: during a trial `p` pauses or resumes the policy, `t` hands the arm
+    to the rig's teleop input, `s` stops the trial and `q` the evaluation (each followed by Enter); between
+    trials it asks the operator to reset the scene and to label the trial."""
 
+    KEYS = ("p", "t", "s", "q")
+    HELP = "keys during a trial (then Enter): p pause/resume, t take over, s stop the trial, q stop the evaluation"
 
-def _ask(k: int, task: Any) -> bool | None:
-    while True:
-        answer = input(f"trial {k + 1}: did it succeed? [y/n, Enter leaves it unlabelled] ").strip().lower()
-        if answer in ("y", "yes"):
-            return True
-        if answer in ("n", "no"):
-            return False
-        if answer == "":
-            return None
+    def __init__(self) -> None:
+        super().__init__()
+        self._lines: collections.deque[str | None] = collections.deque()
+        self._arrived = threading.Condition()
+        threading.Thread(target=self._read, name="console", daemon=True).start()
+
+    def _read(self) -> None:
+        for line in sys.stdin:
+            with self._arrived:
+                self._lines.append(line.strip().lower())
+                self._arrived.notify_all()
+        with self._arrived:
+            self._lines.append(None)  # end of input: nothing more will come
+            self._arrived.notify_all()
+
+    def _line(self) -> str | None:
+        with self._arrived:
+            self._arrived.wait_for(lambda: bool(self._lines))
+            line = self._lines[0]
+            if line is not None:  # the end of input stays, for every later prompt
+                self._lines.popleft()
+            return line
+
+    def poll(self) -> None:
+        # only the trial's keys are taken here; anything else typed ahead waits for the next prompt
+        while True:
+            with self._arrived:
+                if not self._lines or self._lines[0] not in self.KEYS:
+                    return
+                line = self._lines.popleft()
+            if line == "p":
+                print(
+                    "paused: the arm holds" if self.toggle_pause() else "resumed: the policy drives",
+                    flush=True,
+                )
+            elif line == "t":
+                self.take_over()
+                print("taken over: the teleop input drives; the trial keeps recording", flush=True)
+            elif line == "s":
+                self.stop_trial()
+            else:
+                self.abort()
+
+    def ready(self, k: int, task: Any) -> None:
+        print(
+            f"trial {k + 1}: reset the scene for {task.name!r}, then press Enter to let the policy drive",
+            flush=True,
+        )
+        if self._line() in (None, "q"):
+            self.abort()
+
+    def ask(self, k: int, task: Any) -> bool | None:
+        while True:
+            print(f"trial {k + 1}: did it succeed? [y/n, Enter leaves it unlabelled]", flush=True)
+            answer = self._line()
+            if answer in ("y", "yes"):
+                return True
+            if answer in ("n", "no"):
+                return False
+            if answer in ("", None):
+                return None
 
 
 @dataclass

@@ -23,7 +23,7 @@ import numpy as np
 
 from collect import __version__
 from collect.clock import now_ns
-from collect.config import RigConfig
+from collect.config import RigConfig, interactive_sim_rig
 from collect.devices import Frame, Sample, TeleopCommand, device_notes
 from collect.eval.results import results, to_csv, to_markdown, trials_from_folders
 from collect.eval.rollout import Pilot, PilotStats
@@ -48,7 +48,11 @@ EVAL_SEED = 1_000_000  # trial seeds start here, well away from the seeds demons
 
 @runtime_checkable
 class Verdict(Protocol):
-    """A device that knows how the task went (the simulator): "success", "crushed", "dropped" or None."""
+    """A device that may know how the task went: "success", "crushed", "dropped" or None while undecided. Only
+    one whose `can_judge` is true (the simulator's) decides trials; on a real rig the operator does."""
+
+    @property
+    def can_judge(self) -> bool: ...
 
     def task_outcome(self) -> str | None: ...
 
@@ -88,12 +92,39 @@ class TrialResult:
 
 
 class TrialControl:
-    """What the operator can do while trials run, from any thread: pause the policy, take over, stop."""
+    """What the operator can do while trials run, from any thread: pause the policy, take over, stop a trial or
+    the whole evaluation. `poll` is called about 50 times a second during a trial (a console reads keys there)."""
 
     def __init__(self) -> None:
         self._stop = threading.Event()
         self._abort = threading.Event()
         self.reason = ""
+        self.taken_over = False
+        self._rig: Rig | None = None
+        self._pilot: Pilot | None = None
+
+    def attach(self, rig: Rig, pilot: Pilot) -> None:
+        self._rig, self._pilot = rig, pilot
+
+    def poll(self) -> None:
+        pass
+
+    def toggle_pause(self) -> bool:
+        """Pause the policy (the arm holds) or let it go on; True when now paused."""
+        pilot = self._pilot
+        if pilot is None:
+            return False
+        if pilot.paused:
+            pilot.resume()
+        else:
+            pilot.pause()
+        return pilot.paused
+
+    def take_over(self) -> None:
+        """Hand the arm to the rig's teleop input for the rest of the trial (it keeps recording)."""
+        if self._rig is not None and self._pilot is not None and self._rig.driver is self._pilot:
+            self._rig.drive(None)
+            self.taken_over = True
 
     def stop_trial(self, reason: str = "stopped by the operator") -> None:
         self.reason = reason
@@ -115,6 +146,7 @@ class TrialControl:
     def next_trial(self) -> None:
         self._stop.clear()
         self.reason = ""
+        self.taken_over = False
 
 
 def run_evaluation(
@@ -137,7 +169,8 @@ def run_evaluation(
     """
     if plan.trials < 1:
         raise ValueError(f"trials must be at least 1, got {plan.trials}")
-    rig_config = rig_config or RigConfig(seed=plan.seed)
+    # on the sim rig nothing drives the arm between trials or after a take-over but the app-style target input
+    rig_config = rig_config or interactive_sim_rig(plan.seed)
     control = control or TrialControl()
     done: list[TrialResult] = []
     with folder_lock(plan.out, what="evaluation"):
@@ -146,9 +179,10 @@ def run_evaluation(
             rig.subscribe(recorder.sink)
             wait_until_live(rig)
             references = session_references(plan.out, rig, log, calibrate=plan.calibrate_tactile)
-            verdict = next((d for d in rig.devices.values() if isinstance(d, Verdict)), None)
+            verdict = next((d for d in rig.devices.values() if isinstance(d, Verdict) and d.can_judge), None)
             driver = policy if isinstance(policy, Policy) else policy(rig)
             pilot = Pilot(driver, driver.spec, _frames(rig), task="", replan_s=plan.replan_s)
+            control.attach(rig, pilot)
             try:
                 k = 0
                 for task in plan.tasks:
@@ -242,12 +276,14 @@ def _trial(
         deadline = time.monotonic() + plan.seconds
         while time.monotonic() < deadline and recorder.failure is None:
             time.sleep(0.02)
+            control.poll()
             if control.stopping:
                 reason, notes = "stopped", f"[eval] {control.reason}"
                 break
-            if pilot.error is not None or (rig.stopped and rig.driver is pilot):
+            if pilot.error is not None or rig.stopped:
                 reason = "device_error" if "arm" in rig.errors else "stopped"
-                notes = f"[eval] the arm was stopped: {rig.error_summary() or pilot.error}"
+                why = rig.error_summary() or pilot.error or "the emergency stop was pressed"
+                notes = f"[eval] the arm was stopped: {why}"
                 break
             silent = silent_streams(rig)
             if silent:
@@ -269,6 +305,8 @@ def _trial(
         decided = verdict.task_outcome()
     stats = pilot.stats
     summary = trial_notes(stats, limited.count, decided, sim=verdict is not None)
+    if control.taken_over:
+        summary += "; the operator took over"
     notes = "\n".join(n for n in (notes, summary) if n)
     success: bool | None = (decided == "success") if verdict is not None else None
     if success is None and ask is not None and reason not in ("interrupted", "device_error"):

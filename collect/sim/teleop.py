@@ -125,6 +125,8 @@ class ScriptedTeleop:
         """Ground truth: the chip rests intact on the plate and the gripper has let go of it."""
         return self.world.task_outcome() == "success"
 
+    can_judge = True  # the simulator knows the ground truth
+
     def task_outcome(self) -> str | None:
         """The sim's verdict so far: "success", "crushed", "dropped", or None while undecided."""
         return self.world.task_outcome()
