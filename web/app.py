@@ -1,5 +1,5 @@
 """`vtam app`: the Viser app. It builds one set of handles per browser tab and wires them to session objects
-(recording, curation, training) that hold all the logic and outlive every tab.
+(recording, curation, training, evaluation) that hold all the logic and outlive every tab.
 
     vtam app --port 8080 --data DATA     # http://127.0.0.1:8080
 
@@ -23,12 +23,14 @@ from collect.devices import ArmState, GripperState
 from collect.recorder.recorder import RecorderSettings
 from collect.session import wait_until_live
 from web.curate import Curation
+from web.evaluate import Evaluation
 from web.live import LiveFeed
 from web.paths import DataRoot
 from web.record import NotAllowed, RecordSession, Setup, app_rig
 from web.scene import ArmScene
 from web.train import TrainJobs
 from web.ui_curate import CurateTab
+from web.ui_evaluate import EvaluateTab
 from web.ui_record import RecordTab
 from web.ui_train import TrainTab
 
@@ -53,6 +55,7 @@ class Page:
     record: RecordTab
     curate: CurateTab
     train: TrainTab
+    evaluate: EvaluateTab
 
 
 class App:
@@ -78,6 +81,8 @@ class App:
             self.curation = self._stack.enter_context(Curation(self.data))
             threading.Thread(target=self.curation.warm_up, name="curate-warm-up", daemon=True).start()
             self.jobs = TrainJobs(self.data)
+            self.evaluation = Evaluation(self.session, self.jobs)
+            self._stack.callback(self.evaluation.close)  # before the rig closes: the policy's server ends
             self.server = viser.ViserServer(
                 host=self.options.host, port=self.options.port, label="vtam-studio", verbose=False
             )
@@ -127,8 +132,10 @@ class App:
             curate = CurateTab(client, self.curation)
         with tabs.add_tab("Train", viser.Icon.CHART_LINE):
             train = TrainTab(client, self.jobs, self.data)
+        with tabs.add_tab("Evaluate", viser.Icon.TARGET):
+            evaluate = EvaluateTab(client, self.evaluation)
         with self._tabs_lock:
-            self._tabs[client.client_id] = Page(record, curate, train)
+            self._tabs[client.client_id] = Page(record, curate, train, evaluate)
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
         with self._tabs_lock:
@@ -170,7 +177,11 @@ class App:
                 world = self.session.objects()
                 if world is not None:
                     scene.update_objects(
-                        world.chip_pose, world.chip_size, world.plate_position, world.plate_radius
+                        world.chip_pose,
+                        world.chip_size,
+                        world.plate_position,
+                        world.plate_radius,
+                        crushed=world.chip_crushed,
                     )
                 target = self.session.teleop.target() if self.session.teleop is not None else None
                 idle = time.monotonic() - self._last_drag > 0.5
@@ -182,7 +193,8 @@ class App:
 
     # ---- the refresh loop ------------------------------------------------------------------------------------
     def _loop(self) -> None:
-        """The Record view at 10 Hz: timers, the banner, device status, the force plot. Nothing slow here."""
+        """The Record and Evaluate views at 10 Hz: timers, banners, device status, the force plot, the trial.
+        Nothing slow here."""
         period = 1.0 / REFRESH_HZ
         k = 0
         while not self._stop.wait(period):
@@ -196,6 +208,7 @@ class App:
                         page.record.refresh_devices(status)
                     if k % 2 == 0:
                         page.record.refresh_force()
+                    page.evaluate.refresh(status)
             except Exception as e:  # the loop keeps the page alive; the error goes to the log
                 print(f"[app] refresh failed: {e!r}")
 
@@ -204,7 +217,7 @@ class App:
         so a slow disk or a busy worker never freezes the Record view."""
         while not self._stop.wait(1.0):
             for page in self.tabs():
-                for refresh in (page.curate.refresh, page.train.refresh):
+                for refresh in (page.curate.refresh, page.train.refresh, page.evaluate.refresh_slow):
                     try:
                         refresh()
                     except Exception as e:

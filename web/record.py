@@ -1,10 +1,13 @@
 """The operator's recording loop, held by the server: idle -> countdown -> recording -> review -> reset -> idle.
 
 The session owns the running rig and the recorder for the app's whole life, so closing or reloading a tab
-never touches an episode. Every method that changes something takes the calling tab's id and checks, under
-one lock, that the tab holds control and that the action is allowed in the current state: the page's disabled
-buttons are only a hint (any websocket client can press any button). The emergency stop is the exception:
-every tab, watching or not, may press it.
+never touches an episode. An evaluation trial (web/evaluate.py's `TrialRun`) is a recording like any other,
+into the set "eval", during which a policy drives the arm: the same states, review, keep and discard.
+
+Every method that changes something takes the calling tab's id and checks, under one lock, that the tab holds
+control and that the action is allowed in the current state: the page's disabled buttons are only a hint (any
+websocket client can press any button). The emergency stop is the exception: every tab, watching or not, may
+press it.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
@@ -25,6 +28,7 @@ from collect import __version__
 from collect.clock import now_ns
 from collect.config import RigConfig, TargetTeleopConfig
 from collect.devices import DeviceError, Frame, device_notes
+from collect.eval.protocol import write_tables
 from collect.files import FolderLockedError, folder_lock
 from collect.monitor import RigMonitor, StreamHealth
 from collect.recorder.episode import EpisodeInfo, Outcome, episode_stem
@@ -36,6 +40,9 @@ from collect.sim.world import SimWorld
 from collect.tactile_reference import SessionReferences, TactileReference
 from collect.teleop import TargetTeleop
 from web.paths import DataRoot, check_name
+
+if TYPE_CHECKING:
+    from web.evaluate import TrialRun, TrialStatus
 
 State = Literal["idle", "countdown", "recording", "review", "reset"]
 
@@ -86,6 +93,7 @@ class Review:
     sync_table: str
     success: bool | None = None  # the operator's label so far
     operator_notes: str = ""
+    verdict: str | None = None  # an evaluation trial's: the sim's ("success", "crushed", "dropped"), if any
 
 
 @dataclass(frozen=True)
@@ -120,6 +128,7 @@ class Status:
     version: int  # increases with every change of state, so pages redraw only when needed
     notes: dict[str, list[str]] = field(default_factory=dict)  # per device: what the operator should know
     tactile_reference: ReferenceStatus | None = None  # None: the rig has no tactile sensor
+    trial: TrialStatus | None = None  # the evaluation trial recording or in review
 
 
 class RecordSession:
@@ -146,6 +155,9 @@ class RecordSession:
         self._episode_index = 0
         self._folder_lock: contextlib.ExitStack | None = None
         self._references: SessionReferences | None = None  # the recording set's tactile references
+        self._trial: TrialRun | None = None  # the evaluation trial recording or in review
+        # the trials' folder and its lock, held from the first trial on (unless it is the recording set)
+        self._eval_lock: tuple[Path, contextlib.ExitStack] | None = None
         self._listeners: list[Callable[[], None]] = []
         self.rig: Rig
         self.recorder: Recorder
@@ -161,6 +173,7 @@ class RecordSession:
             self.rig.subscribe(self.monitor.add)
             self.rig.subscribe(self.recorder.sink)
             self._stack.callback(self._release_folder)
+            self._stack.callback(self._release_eval_folder)
             self._use_folder(self._setup.recordings)
             self._next_scene()
         except BaseException:
@@ -203,6 +216,11 @@ class RecordSession:
                     self.teleop.hold()
                 self._changed()
 
+    def require(self, client: str, *states: State) -> None:
+        """Refuse (NotAllowed) unless `client` holds control and the session is in one of `states` (any if none)."""
+        with self._lock:
+            self._require(client, *states)
+
     def _require(self, client: str, *states: State) -> None:
         if self._controller != client:
             raise NotAllowed("this tab is watching: press 'Take control' first")
@@ -242,6 +260,8 @@ class RecordSession:
             if self._state == "countdown":
                 self._state = "idle"
                 self._changed("countdown cancelled")
+            elif self._trial is not None:
+                self._finish(Outcome(stop_reason="stopped", notes="[eval] stopped by the operator"))
             else:
                 self._finish(Outcome(stop_reason="completed"))
 
@@ -268,6 +288,7 @@ class RecordSession:
             if review.operator_notes.strip():
                 notes = "\n".join(x for x in (review.notes, review.operator_notes.strip()) if x)
                 annotate(review.path.parent, review.path.name, notes=notes)
+            self._write_tables()
             self._after_review(f"kept {review.path.name}")
             return review.path
 
@@ -280,6 +301,7 @@ class RecordSession:
             review = self._review
             assert review is not None
             delete(review.path.parent, review.path.name)
+            self._write_tables()
             self._after_review(f"discarded {review.path.name} (restorable from the trash)")
             return review.path
 
@@ -299,6 +321,40 @@ class RecordSession:
             self._require(client)
             self.rig.resume()
             self._changed("emergency stop released")
+
+    # ---- evaluation trials (web/evaluate.py builds them) --------------------------------------------------------
+    def start_trial(self, client: str, trial: TrialRun) -> None:
+        """Record an evaluation trial now (no countdown): `trial`'s policy drives until the sim's verdict, its
+        time limit or Stop; then it waits for review like any episode."""
+        with self._lock:
+            self._require(client, "idle")
+            if self.rig.stopped:
+                raise NotAllowed("the emergency stop is engaged: release it first")
+            self._lock_eval_folder(trial.folder)
+            self._trial = trial
+            self._begin()
+            if self._state != "recording":
+                self._trial = None
+
+    def pause_trial(self, client: str, paused: bool) -> None:
+        """Pause (the arm holds where it is) or resume the policy of the trial being recorded."""
+        with self._lock:
+            self._running_trial(client).pause(paused)
+            self._changed("trial paused: the arm holds" if paused else "trial resumed")
+
+    def take_over(self, client: str) -> None:
+        """Hand the arm from the policy to the operator's input (gizmo, keys) for the rest of the trial, which
+        keeps recording; its notes say so."""
+        with self._lock:
+            trial = self._running_trial(client)
+            trial.take_over(self.rig, self.recorder.elapsed_s())
+            self._changed("taken over: you drive the arm; the trial keeps recording")
+
+    def _running_trial(self, client: str) -> TrialRun:
+        self._require(client, "recording")
+        if self._trial is None:
+            raise NotAllowed("no evaluation trial is running (this is a demonstration)")
+        return self._trial
 
     # ---- the no-contact tactile reference --------------------------------------------------------------------
     def capture_tactile_reference(self, client: str) -> list[TactileReference]:
@@ -385,6 +441,10 @@ class RecordSession:
                     self._finish(
                         Outcome(stop_reason="device_error", notes=silence_note(self.rig, silent, who="app"))
                     )
+                elif self._trial is not None and (ended := self._trial.check(self.rig)):
+                    self._finish(ended)
+                    if self._trial.failed:
+                        self._changed(f"TRIAL STOPPED: {self._trial.ended}")
                 elif self.rig.stopped:  # the rig stopped the arm itself (an arm fault, a lost teleop input)
                     details = self.rig.error_summary()
                     note = "[app] the rig stopped the arm" + (f" ({details})" if details else "")
@@ -420,6 +480,7 @@ class RecordSession:
                 version=self._version,
                 notes=device_notes(self.rig.devices),
                 tactile_reference=self._reference_status(),
+                trial=self._trial.status() if self._trial is not None else None,
             )
 
     def objects(self) -> WorldSnapshot | None:
@@ -436,10 +497,13 @@ class RecordSession:
 
     # ---- internals (called with the lock held) ---------------------------------------------------------
     def _begin(self) -> None:
-        setup = self._setup
+        setup, trial = self._setup, self._trial
+        if trial is not None:  # the trial's own scene (the sim places it from the seed; the arm goes home)
+            self.rig.start_episode(trial.number, seed=trial.seed)
         start = now_ns()
-        folder = self.data.resolve("recordings", setup.recordings)
-        path = folder / f"{episode_stem(setup.task, start, self._episode_index)}.mcap"
+        folder = trial.folder if trial is not None else self.data.resolve("recordings", setup.recordings)
+        index = trial.number if trial is not None else self._episode_index
+        path = folder / f"{episode_stem(setup.task, start, index)}.mcap"
         info = EpisodeInfo(
             episode_id=uuid.uuid4().hex,
             task=setup.task,
@@ -448,7 +512,9 @@ class RecordSession:
             rig=self.rig_config.to_dict(),
             software_version=__version__,
             start_time_ns=start,
-            extra={"kind": "demo", "index": str(self._episode_index), "seed": str(self._seed())},
+            extra=trial.extra()
+            if trial is not None
+            else {"kind": "demo", "index": str(self._episode_index), "seed": str(self._seed())},
         )
         if self._references is not None:
             info.extra.update(self._references.episode_extra())
@@ -456,7 +522,7 @@ class RecordSession:
             self.recorder.start(
                 path,
                 info,
-                planned_seconds=min(setup.max_seconds, 120.0),
+                planned_seconds=trial.seconds if trial is not None else min(setup.max_seconds, 120.0),
                 calibrations=self.rig.calibrations(),
             )
         except RecorderError as e:
@@ -465,20 +531,30 @@ class RecordSession:
             return
         if self._references is not None:
             self._references.write_into(self.recorder)  # the session's no-contact reference, if one fits
-        if setup.autopilot and self.teleop is not None:
+        if trial is not None:
+            trial.begin(self.rig)
+        elif setup.autopilot and self.teleop is not None:
             self.teleop.set_autopilot(True)
         self._state = "recording"
-        self._changed(f"recording {path.name}")
+        self._changed(f"recording {path.name}" + (f": {trial.describe()}" if trial is not None else ""))
 
     def _finish(self, outcome: Outcome) -> None:
         teleop = self.teleop
         if teleop is not None and teleop.autopilot:
             teleop.set_autopilot(False)
             teleop.hold()
-        sim_success = teleop.ground_truth() if teleop is not None else None
+        verdict = None
+        if self._trial is not None:
+            outcome = self._trial.end(self.rig, outcome)  # the operator's input has the arm again
+            verdict = self._trial.verdict
+            sim_success = None if not self._trial.sim else verdict == "success"
+        else:
+            sim_success = teleop.ground_truth() if teleop is not None else None
         result = self.recorder.stop(outcome)
         self.last_result = result
-        self._episode_index += 1
+        in_set = result.path.parent == self.data.resolve("recordings", self._setup.recordings)
+        if in_set:  # a trial in the eval folder is not an episode of the recording set
+            self._episode_index += 1
         self._review = Review(
             path=result.path,
             duration_s=result.duration_s,
@@ -488,6 +564,7 @@ class RecordSession:
             sim_success=sim_success,
             sync_table=result.sync.format_table(),
             success=sim_success,
+            verdict=verdict,
         )
         self._state = "review"
         why = "" if result.outcome.stop_reason == "completed" else f" ({result.outcome.stop_reason})"
@@ -495,6 +572,7 @@ class RecordSession:
 
     def _after_review(self, message: str) -> None:
         self._review = None
+        self._trial = None
         self._next_scene()
         if self._setup.reset_s > 0:
             self._state = "reset"
@@ -512,6 +590,8 @@ class RecordSession:
 
     def _use_folder(self, name: str) -> None:
         folder = self.data.resolve("recordings", name)
+        if self._eval_lock is not None and self._eval_lock[0] == folder:
+            self._release_eval_folder()  # the set's own lock covers the trials' folder from now on
         stack = contextlib.ExitStack()
         try:
             stack.enter_context(folder_lock(folder, what="recording"))
@@ -526,6 +606,31 @@ class RecordSession:
             self._message = (
                 f"recovered {len(recovered)} interrupted episode(s) in {name}: review them in Curate"
             )
+
+    def _write_tables(self) -> None:
+        """After a trial is kept or discarded: results.md and results.csv of its folder, rebuilt."""
+        if self._trial is not None and self._review is not None:
+            write_tables(self._review.path.parent)
+
+    def _lock_eval_folder(self, folder: Path) -> None:
+        """Hold the trials' folder for this app too (unless it is the recording set, already held)."""
+        if folder == self.data.resolve("recordings", self._setup.recordings):
+            return
+        if self._eval_lock is not None and self._eval_lock[0] == folder:
+            return
+        stack = contextlib.ExitStack()
+        try:
+            stack.enter_context(folder_lock(folder, what="evaluation"))
+        except FolderLockedError as e:
+            raise NotAllowed(str(e)) from e
+        recover_folder(folder, log=lambda _line: None)
+        self._release_eval_folder()
+        self._eval_lock = (folder, stack)
+
+    def _release_eval_folder(self) -> None:
+        if self._eval_lock is not None:
+            self._eval_lock[1].close()
+            self._eval_lock = None
 
     def _release_folder(self) -> None:
         if self._folder_lock is not None:
