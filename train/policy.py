@@ -13,6 +13,12 @@ An observation is what the rig has at the current tick:
 
 and a chunk holds `action` (H, 7), `force` (H, 3) and `state` (H, 16) in dataset units. The backbone runs once
 per chunk; its per-layer states are reused by every denoising step of the action expert.
+
+On the wire everything is data: msgpack maps whose arrays travel as dtype + shape + bytes (object dtypes are
+refused), never pickle. A server on loopback serves whoever connects from this machine (but not a web page: a
+browser's Origin header is refused); one bound to any other interface needs an access token, which the client
+sends as `Authorization: Bearer <token>` in the websocket handshake and the server checks before anything is
+served. The token travels in clear text over ws://: keep such a server on a trusted network, or behind TLS.
 """
 
 from __future__ import annotations
@@ -20,6 +26,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import hmac
+import ipaddress
 import threading
 import time
 from dataclasses import dataclass
@@ -223,16 +231,60 @@ def decode_message(data: bytes) -> dict[str, Any]:
     return value
 
 
-class PolicyServer:
-    """Serve a `Policy` over a websocket on `host:port` (127.0.0.1 unless told otherwise)."""
+TOKEN_ENV = "VTAM_POLICY_TOKEN"  # where `vtam serve-policy` and `vtam eval` look for the token by default
 
-    def __init__(self, policy: Policy, *, host: str = "127.0.0.1", port: int = 8765) -> None:
+
+def is_loopback(host: str) -> bool:
+    """Whether binding `host` keeps a server on this machine ("" and 0.0.0.0 are every interface)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name: whatever interface it resolves to is reachable from elsewhere
+
+
+class PolicyServer:
+    """Serve a `Policy` over a websocket on `host:port` (127.0.0.1 unless told otherwise).
+
+    With `token`, a client that does not send it in the handshake is refused (HTTP 401) before anything is
+    served; any host but loopback requires one. A connection from a web page (one with an Origin header) is
+    refused (HTTP 403): the policy's clients are programs, and a page the operator has open must not be one.
+    """
+
+    def __init__(
+        self, policy: Policy, *, host: str = "127.0.0.1", port: int = 8765, token: str | None = None
+    ) -> None:
+        token = token.strip() if token is not None else None
+        if token is not None and not token:
+            raise ValueError("the access token is empty; give a real one or none")
+        if token is None and not is_loopback(host):
+            raise ValueError(
+                f"serving the policy on {host} reaches the network: give an access token (--token or "
+                f"{TOKEN_ENV}) that its clients send, or bind 127.0.0.1"
+            )
         self.policy = policy
         self.host, self.port = host, port
+        self._token = token.encode() if token is not None else None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._ready = threading.Event()
         self._stop: asyncio.Event | None = None
+
+    def _check_access(self, connection: Any, request: Any) -> Any:
+        """Refuse the handshake of a client without the token: it never reaches `_handle`."""
+        from http import HTTPStatus
+
+        if self._token is not None:
+            scheme, _, given = str(request.headers.get("Authorization", "")).partition(" ")
+            # compare_digest: a wrong token takes as long to refuse however many of its first bytes are right
+            if scheme.lower() != "bearer" or not hmac.compare_digest(given.strip().encode(), self._token):
+                return connection.respond(
+                    HTTPStatus.UNAUTHORIZED,
+                    "this policy server needs its access token (Authorization: Bearer TOKEN); "
+                    "none or a wrong one was sent\n",
+                )
+        return None
 
     async def _handle(self, websocket: Any) -> None:
         from websockets.exceptions import ConnectionClosed
@@ -267,7 +319,15 @@ class PolicyServer:
         from websockets.asyncio.server import serve
 
         self._stop = asyncio.Event()
-        async with serve(self._handle, self.host, self.port, max_size=64 << 20) as server:
+        async with serve(
+            self._handle,
+            self.host,
+            self.port,
+            max_size=64 << 20,
+            compression=None,  # deflating raw camera frames costs ~0.8 s a request for little gain
+            origins=[None],  # programs send no Origin header; a browser always does
+            process_request=self._check_access,
+        ) as server:
             self.port = server.sockets[0].getsockname()[1] if self.port == 0 else self.port
             self._ready.set()
             await self._stop.wait()
@@ -290,14 +350,31 @@ class PolicyServer:
             self._thread.join(timeout=5)
 
 
-class RemotePolicy:
-    """The client of a `PolicyServer`: the same `predict` as a local policy."""
+class PolicyAccessDenied(PermissionError, ConnectionError):
+    """The policy server refused this client's access token (or its lack of one)."""
 
-    def __init__(self, url: str, *, timeout_s: float = 10.0) -> None:
+
+class RemotePolicy:
+    """The client of a `PolicyServer`: the same `predict` as a local policy. `token`: the server's access token,
+    sent in the handshake (a server on loopback without one needs none)."""
+
+    def __init__(self, url: str, *, token: str | None = None, timeout_s: float = 10.0) -> None:
+        from websockets.exceptions import InvalidStatus
         from websockets.sync.client import connect
 
+        headers = {"Authorization": f"Bearer {token.strip()}"} if token else None
         try:
-            self._ws = connect(url, max_size=64 << 20, open_timeout=timeout_s)
+            self._ws = connect(
+                url, max_size=64 << 20, open_timeout=timeout_s, additional_headers=headers, compression=None
+            )
+        except InvalidStatus as e:
+            if e.response.status_code == 401:
+                given = "the access token given was refused" if token else "it needs an access token"
+                raise PolicyAccessDenied(
+                    f"the policy server at {url} refused this client: {given}; set the token the server was "
+                    f"started with (`vtam eval --policy-token TOKEN` or {TOKEN_ENV})"
+                ) from e
+            raise ConnectionError(f"the policy server at {url} refused the connection ({e})") from e
         except (OSError, TimeoutError) as e:
             raise ConnectionError(
                 f"cannot reach the policy server at {url} ({e}); start it with `vtam serve-policy` there"

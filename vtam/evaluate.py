@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import collections
+import os
 import signal
 import sys
 import threading
@@ -28,6 +29,9 @@ class Eval:
     """A stage-II checkpoint: a run folder (its latest checkpoint) or one checkpoints/step_N folder."""
     policy_url: str | None = None
     """Instead of --checkpoint: the websocket URL of a policy server (`vtam serve-policy`)."""
+    policy_token: str | None = None
+    """With --policy-url: the server's access token (default: $VTAM_POLICY_TOKEN; a server on loopback may need
+    none)."""
     out: Path = Path("recordings/eval")
     """Folder the trials go into (the app's Evaluate view uses data/recordings/eval)."""
     trials: int = 20
@@ -125,9 +129,9 @@ class Eval:
 
     def _policy(self) -> Any:
         if self.policy_url is not None:
-            from train.policy import RemotePolicy
+            from train.policy import TOKEN_ENV, RemotePolicy
 
-            return RemotePolicy(self.policy_url)
+            return RemotePolicy(self.policy_url, token=self.policy_token or os.environ.get(TOKEN_ENV) or None)
         from train.policy import LocalPolicy
 
         assert self.checkpoint is not None
@@ -219,7 +223,10 @@ class ServePolicy:
     checkpoint: Path
     """A stage-II checkpoint: a run folder (its latest checkpoint) or one checkpoints/step_N folder."""
     host: str = "127.0.0.1"
-    """Interface to bind; anything but loopback serves the policy to the network."""
+    """Interface to bind; anything but loopback serves the policy to the network and needs --token."""
+    token: str | None = None
+    """An access token every client must send (`vtam eval --policy-token`); default $VTAM_POLICY_TOKEN. Required
+    for any host but loopback; make one with `python -c "import secrets; print(secrets.token_urlsafe())"`."""
     port: int = 8765
     """Port to listen on (0: any free one, printed)."""
     device: str = "cpu"
@@ -228,11 +235,35 @@ class ServePolicy:
     """Denoising steps of the action expert per chunk."""
 
     def run(self) -> int:
+        from train.policy import TOKEN_ENV, is_loopback
+
+        # before the checkpoint loads (which takes a while): a server the network can reach needs a token
+        token = self.token if self.token is not None else os.environ.get(TOKEN_ENV) or None
+        if token is not None and not token.strip():
+            print("error: the access token is empty; give a real one or none", file=sys.stderr)
+            return 2
+        if not is_loopback(self.host):
+            if token is None:
+                print(
+                    f"error: --host {self.host} would serve the policy to the network without access control; "
+                    f"give an access token with --token TOKEN (or {TOKEN_ENV}) that clients send with "
+                    "`vtam eval --policy-token`, or keep the default --host 127.0.0.1",
+                    file=sys.stderr,
+                )
+                return 2
+            print(
+                f"warning: serving the policy to the network on {self.host}:{self.port}; only clients with the "
+                "access token are served, and the token travels in clear text (use a trusted network)",
+                file=sys.stderr,
+                flush=True,
+            )
+        from train.checkpoints import resolve_checkpoint
         from train.policy import LocalPolicy, PolicyServer
 
         try:
+            resolve_checkpoint(self.checkpoint)  # a missing one is said at once, before torch loads
             policy = LocalPolicy(self.checkpoint, device=self.device, denoise_steps=self.denoise_steps)
-            server = PolicyServer(policy, host=self.host, port=self.port).start()
+            server = PolicyServer(policy, host=self.host, port=self.port, token=token).start()
         except (FileNotFoundError, ValueError, RuntimeError, OSError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
