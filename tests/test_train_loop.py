@@ -190,4 +190,180 @@ def test_ctrl_c_saves_a_checkpoint_that_resumes(dataset: Path, tmp_path: Path) -
         [*cmd, "--steps", str(stopped + 2), "--resume"], capture_output=True, text=True, timeout=300
     )
     assert done.returncode == 0, done.stderr
-    assert read_checkpoint(out)[1]["step"] == stopped + 2
+    resumed, description = read_checkpoint(out)
+    assert description["step"] == stopped + 2
+    # Ctrl-C lets the step in progress finish before it saves: the resumed run is the uninterrupted one
+    straight = train(tiny(dataset, tmp_path / "straight", steps=stopped + 2), log=lambda line: None)
+    reference = load_file(str(straight / "model.safetensors"))
+    for key in reference:
+        torch.testing.assert_close(resumed[key], reference[key], rtol=1e-5, atol=1e-6, msg=key)
+
+
+def test_a_run_killed_outright_resumes_from_its_last_checkpoint_with_the_same_results(
+    dataset: Path, tmp_path: Path
+) -> None:
+    """SIGKILL (no handler, no last save) some steps after a checkpoint: `--resume` redoes those steps and ends
+    where an uninterrupted run of the same seed ends, to float noise."""
+    import signal
+    import time
+
+    steps, every = 12, 4
+    straight = train(
+        tiny(dataset, tmp_path / "a", steps=steps, checkpoint_every=every), log=lambda line: None
+    )
+    cmd = [sys.executable, "-m", "vtam", "train", "--preset", "tiny", "--dataset", str(dataset)]
+    cmd += ["--out", str(tmp_path / "b"), "--checkpoint-every", str(every)]
+    metrics = tmp_path / "b" / "metrics.jsonl"
+    # it would run on and on: only the kill stops it, never the end of its steps
+    log = tmp_path / "killed.log"
+    with log.open("wb") as output:
+        proc = subprocess.Popen([*cmd, "--steps", "100000"], stdout=output, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            # the first checkpoint is on disk and the run is two steps past it
+            latest = tmp_path / "b" / "checkpoints" / "latest"
+            if latest.exists() and len(metrics.read_bytes().splitlines()) >= every + 2:
+                break
+            time.sleep(0.02)
+        assert proc.poll() is None, log.read_text()[-2000:]
+        proc.send_signal(signal.SIGKILL)  # Popen signals its own child by pid
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    killed_at = len(metrics.read_bytes().splitlines())
+    _, description = read_checkpoint(tmp_path / "b")  # what `latest` names is whole
+    saved = description["step"]
+    assert saved % every == 0 and every <= saved < killed_at < steps, (saved, killed_at)
+
+    done = subprocess.run(
+        [*cmd, "--steps", str(steps), "--resume"], capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert f"resuming {tmp_path / 'b' / 'checkpoints' / f'step_{saved:06d}'} at step {saved}" in done.stdout
+
+    reference = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    logged = [
+        json.loads(x) for x in metrics.read_text().splitlines()
+    ]  # every line whole: none torn by the kill
+    # the killed run's steps, then the resumed run's: the steps between the checkpoint and the kill come twice
+    assert [r["step"] for r in logged] == [*range(1, killed_at + 1), *range(saved + 1, steps + 1)]
+    again = logged[killed_at:]
+    assert [r["loss"] for r in again] == pytest.approx(
+        [r["loss"] for r in reference[saved:]], rel=1e-5, abs=1e-7
+    )
+    for key in ("loss/video", "lr"):
+        assert [r[key] for r in again] == pytest.approx(
+            [r[key] for r in reference[saved:]], rel=1e-5, abs=1e-7
+        )
+    first = logged[saved:killed_at]  # what the killed run did past its checkpoint, redone the same
+    assert [r["loss"] for r in first] == pytest.approx(
+        [r["loss"] for r in again[: killed_at - saved]], rel=1e-5
+    )
+
+    a = load_file(str(straight / "model.safetensors"))
+    b = load_file(str(resolve_checkpoint(tmp_path / "b") / "model.safetensors"))
+    assert a.keys() == b.keys() and read_checkpoint(tmp_path / "b")[1]["step"] == steps
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=1e-5, atol=1e-6, msg=key)
+    assert not list((tmp_path / "b" / "checkpoints").glob(".tmp*")), (
+        "the resumed run cleared what the kill left"
+    )
+
+
+# file operations a checkpoint writer makes (each an audit event raised just before the operation happens)
+WRITES = {
+    "os.mkdir",
+    "open",
+    "os.rename",
+    "os.link",
+    "os.remove",
+    "os.rmdir",
+    "shutil.rmtree",
+    "shutil.copytree",
+}
+
+
+def test_a_kill_at_any_point_of_a_checkpoint_write_leaves_latest_whole(tmp_path: Path) -> None:
+    """SIGKILL the writer just before each of its file operations in turn, for a new step and for a step saved
+    before (a run started again in its folder): `latest` always names a whole checkpoint, the old or the new,
+    and the next save clears what the kill left."""
+    import os
+    import shutil
+    import signal
+    import time
+    import warnings
+
+    from train.loop import save_checkpoint
+
+    torch.manual_seed(0)
+    model = torch.nn.Linear(3, 2)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=0.1)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1.0)
+    config = preset("tiny")
+
+    def save(run: Path, step: int, lr: float) -> None:
+        """A checkpoint whose weights and optimizer both say which save it was (`lr`)."""
+        with torch.no_grad():
+            model.weight.fill_(lr)
+        optimizer.param_groups[0]["lr"] = lr
+        save_checkpoint(run, step, model, optimizer, scheduler, config, {})
+
+    def killed_at(event: int, run: Path, step: int, lr: float) -> bool:
+        """Save in a child process that SIGKILLs itself at its `event`-th file operation; False if it finished."""
+        with warnings.catch_warnings():
+            warnings.simplefilter(
+                "ignore", DeprecationWarning
+            )  # fork with threads: the child only writes files
+            pid = os.fork()
+        if pid == 0:  # the child: never returns into pytest
+            seen = 0
+
+            def hook(name: str, args: tuple[object, ...]) -> None:
+                nonlocal seen
+                if name in WRITES:
+                    seen += 1
+                    if seen == event:
+                        os.kill(os.getpid(), signal.SIGKILL)
+
+            try:
+                sys.addaudithook(hook)
+                save(run, step, lr)
+            finally:
+                os._exit(0)
+        deadline = time.monotonic() + 30
+        while (status := os.waitpid(pid, os.WNOHANG))[0] == 0:
+            if time.monotonic() > deadline:
+                os.kill(pid, signal.SIGKILL)
+                os.waitpid(pid, 0)
+                pytest.fail(f"the writer killed at operation {event} hung")
+            time.sleep(0.005)
+        code = os.waitstatus_to_exitcode(status[1])
+        assert code in (0, -signal.SIGKILL), code
+        return code == -signal.SIGKILL
+
+    for before, step, lr in (((1, 0.1),), 2, 0.2), (((1, 0.1), (2, 0.2)), 2, 0.3):
+        start = tmp_path / f"start-{lr}"
+        for earlier_step, earlier_lr in before:
+            save(start, earlier_step, earlier_lr)
+        expected = {before[-1][1], lr}  # the last save before, or this one: nothing else
+        for event in range(1, 200):
+            run = tmp_path / f"run-{lr}-{event}"
+            shutil.copytree(start, run)
+            if not killed_at(event, run, step, lr):
+                assert event > 3, "the writer was never killed"
+                break
+            folder = resolve_checkpoint(run)
+            state = torch.load(folder / "state.pt", weights_only=True)
+            saved_lr = state["optimizer"]["param_groups"][0]["lr"]
+            assert saved_lr in expected, (event, folder)
+            loaded, description = read_checkpoint(run)
+            assert description["step"] == state["step"] == {0.1: 1}.get(saved_lr, 2)
+            torch.testing.assert_close(loaded["weight"], torch.full((2, 3), saved_lr))  # from the same save
+            save(run, 3, 0.4)  # the restarted run's next checkpoint
+            assert resolve_checkpoint(run) == run / "checkpoints" / "step_000003"
+            assert not list((run / "checkpoints").glob(".tmp*")), f"killed at {event}: left {os.listdir(run)}"
+        else:
+            pytest.fail("the writer never finished")

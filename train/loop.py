@@ -15,8 +15,13 @@ step time, samples/s) and `checkpoints/step_NNNNNN/` with
                         loaded with `torch.load(weights_only=True)`: nothing in a checkpoint is code
 
 `checkpoints/latest` names the newest one. `--resume` continues from it exactly: same weights, optimizer
-moments, LR, data order and random state, so the next step matches an uninterrupted run. Ctrl-C saves a
-checkpoint and stops cleanly.
+moments, LR, data order and random state, so the next step matches an uninterrupted run. Ctrl-C (SIGINT) lets
+the step in progress finish, saves a checkpoint and stops; a second Ctrl-C stops at once, saving nothing.
+
+A run killed outright (SIGKILL, power) resumes from its last checkpoint: a checkpoint folder is complete before
+its name appears and `latest` is replaced atomically, so a kill mid-write leaves the previous checkpoint named.
+The resumed run logs the steps between that checkpoint and the kill again, with the same values, after the
+ones the killed run logged (metrics.jsonl is only ever appended to).
 """
 
 from __future__ import annotations
@@ -27,6 +32,8 @@ import math
 import os
 import random
 import shutil
+import signal
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -109,8 +116,8 @@ def save_checkpoint(
     root = run / CHECKPOINTS
     root.mkdir(parents=True, exist_ok=True)
     final = root / f"step_{step:06d}"
-    tmp = root / f".tmp_step_{step:06d}"
-    shutil.rmtree(tmp, ignore_errors=True)
+    # a fresh name each time: an earlier writer's temp folder may be what a kill left `latest` naming
+    tmp = root / f".tmp_step_{step:06d}_{os.getpid()}_{time.time_ns()}"
     tmp.mkdir()
     state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
     save_file(state, str(tmp / "model.safetensors"))
@@ -132,12 +139,37 @@ def save_checkpoint(
         },
         tmp / "state.pt",
     )
-    shutil.rmtree(final, ignore_errors=True)
-    os.replace(tmp, final)
-    (root / LATEST).write_text(final.name + "\n")
-    for old in sorted(p for p in root.glob("step_*") if p.is_dir())[:-keep]:
+    if final.exists():
+        # a step saved before (a run started again in this folder): `latest` may name it, so the old one goes
+        # only once `latest` names a complete copy of the new one, and the new one is in place before it moves
+        _point_latest(root, tmp.name)
+        shutil.rmtree(final)
+        shutil.copytree(tmp, final, copy_function=_link_or_copy)
+        _point_latest(root, final.name)
+        shutil.rmtree(tmp)
+    else:
+        os.replace(tmp, final)
+        _point_latest(root, final.name)
+    older = sorted(p for p in root.glob("step_*") if p.is_dir() and p != final)
+    for old in older[: max(0, len(older) - (keep - 1))]:
         shutil.rmtree(old, ignore_errors=True)
+    for stale in root.glob(".tmp_step_*"):  # what a writer killed mid-checkpoint left
+        shutil.rmtree(stale, ignore_errors=True)
     return final
+
+
+def _point_latest(root: Path, name: str) -> None:
+    """Name the newest checkpoint atomically: a reader (or a resume after a kill) sees the old name or the new."""
+    pointer = root / f".{LATEST}.tmp"
+    pointer.write_text(name + "\n")
+    os.replace(pointer, root / LATEST)
+
+
+def _link_or_copy(source: str, target: str) -> None:
+    try:
+        os.link(source, target)  # the same file system: no second copy of the weights
+    except OSError:
+        shutil.copy2(source, target)
 
 
 def read_checkpoint(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
@@ -214,11 +246,13 @@ def train(config: TrainConfig, *, log: Any = print) -> Path:
     )
     model = VTAM(config)
     start_step = 0
+    resumed_from = run
     if config.resume:
         folder = resolve_checkpoint(run)
         weights, description = read_checkpoint(folder)
         model.load_state_dict(weights)
         start_step = int(description["step"])
+        resumed_from = folder
         log(f"resuming {folder} at step {start_step}")
     elif config.init is not None and Path(config.init).suffix == ".safetensors":
         # a GE-base / LTX-Video style backbone checkpoint (local file): load what matches, report the rest
@@ -249,13 +283,16 @@ def train(config: TrainConfig, *, log: Any = print) -> Path:
         loader = accelerator.prepare_data_loader(loader)
     loss_fn = model.stage1_loss if config.stage == 1 else model.stage2_loss
     batches = _batches(loader, config.seed, start_step, accelerator.device)
-    metrics = (run / "metrics.jsonl").open("a")
+    metrics = _open_metrics(run / "metrics.jsonl")
     norm = normalizer.to_dict()
-    last = run
+    last = resumed_from  # the checkpoint this run stands on, if any
     step = start_step
     bar = tqdm(total=config.steps, initial=start_step, desc=f"stage {config.stage}", disable=None)
+    stop = _StopRequest()
     try:
         while step < config.steps:
+            if stop.requested:
+                raise KeyboardInterrupt
             t0 = time.perf_counter()
             batch = next(batches)
             model.train()
@@ -295,13 +332,64 @@ def train(config: TrainConfig, *, log: Any = print) -> Path:
             if step % config.checkpoint_every == 0 or step == config.steps:
                 last = _save(accelerator, run, step, model, optimizer, scheduler, config, norm)
     except KeyboardInterrupt:
-        log(f"\ninterrupted at step {step}: saving a checkpoint")
-        last = _save(accelerator, run, step, model, optimizer, scheduler, config, norm)
+        if not stop.requested or stop.forced:
+            # out of the middle of a step (a second Ctrl-C): its weights may be half updated; keep the last save
+            log(
+                f"\ninterrupted during step {step + 1}: nothing saved; --resume continues from the last checkpoint"
+            )
+            raise
+        log(f"\ninterrupted after step {step}: saving a checkpoint")
+        if step != _step_of(last):  # the step may just have been saved, and the same state need not be again
+            last = _save(accelerator, run, step, model, optimizer, scheduler, config, norm)
         raise
     finally:
+        stop.close()
         bar.close()
         metrics.close()
     return last
+
+
+def _open_metrics(path: Path) -> Any:
+    """metrics.jsonl for appending. A record a killed run left half-written stays a line of its own (which
+    readers skip) rather than swallowing the first record of the resumed run."""
+    with path.open("ab+") as f:
+        if f.seek(0, os.SEEK_END) > 0:
+            f.seek(-1, os.SEEK_END)
+            if f.read(1) != b"\n":
+                f.write(b"\n")
+    return path.open("a")
+
+
+def _step_of(checkpoint: Path) -> int | None:
+    name = checkpoint.name
+    return int(name.removeprefix("step_")) if name.startswith("step_") and name[5:].isdigit() else None
+
+
+class _StopRequest:
+    """Ctrl-C asks the loop to stop after the step in progress (a checkpoint between an optimizer update's
+    parameters, or after this step's noise was drawn, would not resume exactly); a second one stops at once.
+    Only the main thread receives signals; elsewhere Ctrl-C is not this loop's to handle."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self.forced = False
+        self._installed = threading.current_thread() is threading.main_thread()
+        if self._installed:
+            self._previous = signal.signal(signal.SIGINT, self._on_sigint)
+
+    def _on_sigint(self, signum: int, frame: Any) -> None:
+        if self.requested:
+            self.forced = True
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def close(self) -> None:
+        if self._installed:
+            # None: a handler not set from Python; Python's own then stands in for it
+            signal.signal(
+                signal.SIGINT, self._previous if self._previous is not None else signal.default_int_handler
+            )
+            self._installed = False
 
 
 def _save(
@@ -331,6 +419,8 @@ def _rng_state() -> dict[str, Any]:
         "numpy_gauss": [int(has_gauss), float(cached)],
         "python": torch.tensor(values, dtype=torch.int64),
         "python_gauss": None if gauss is None else float(gauss),
+        # each GPU's generator draws the noise of a step on that GPU (an empty list on a CPU-only machine)
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
     }
 
 
@@ -341,3 +431,6 @@ def _restore_rng(state: dict[str, Any]) -> None:
         ("MT19937", state["numpy"].numpy().astype(np.uint32), state["numpy_pos"], has_gauss, cached)
     )
     random.setstate((3, tuple(int(v) for v in state["python"].tolist()), state["python_gauss"]))
+    cuda = state.get("cuda") or []  # absent from a checkpoint saved before it was kept
+    if cuda and torch.cuda.is_available() and len(cuda) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(cuda)
