@@ -215,6 +215,37 @@ def test_killing_a_conversion_leaves_the_previous_dataset_unchanged(
     assert not any(p.name.startswith(f".{root.name}.staging-") for p in tmp_path.iterdir())
 
 
+def test_two_conversions_at_once_on_one_dataset_one_converts_the_other_is_refused(
+    recordings: dict[str, list[Path]], tmp_path: Path
+) -> None:
+    root = tmp_path / "ds"
+    # both take the lock once their first (short) episode is ready; the winner holds it through the long one
+    sources = [recordings["more"][0], recordings["main"][0]]
+    command = [sys.executable, "-m", "vtam", "convert", *map(str, sources), "--dataset", str(root)]
+    command += ["--workers", "1", "--on-gap", "drop-span", "--min-span-s", "0.5"]
+    procs = [
+        subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)
+    ]
+    try:
+        outputs = [proc.communicate(timeout=300) for proc in procs]
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=10)
+    runs = [(proc.pid, proc.returncode, out, err) for proc, (out, err) in zip(procs, outputs, strict=True)]
+    converted = [r for r in runs if r[1] == 0]
+    refused = [r for r in runs if r[1] != 0]
+    assert len(converted) == 1 and len(refused) == 1, runs
+    (winner, _, out, _), (_, code, _, err) = converted[0], refused[0]
+    assert "2 episode(s) converted" in out
+    assert code == 2 and "Traceback" not in err
+    assert f"error: dataset {root} is being written by another conversion (pid {winner})" in err
+    assert f"the dataset at {root} was left as it was" in err
+    assert load(root).num_episodes == 2 and len(read_index(root)) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".ds.lock", "ds"]  # no staging copy left behind
+
+
 def test_convert_command_line(recordings: dict[str, list[Path]], tmp_path: Path) -> None:
     root = tmp_path / "cli"
     folder = recordings["more"][0].parent
