@@ -368,6 +368,13 @@ def test_a_policy_process_serves_a_tiny_checkpoint_and_ends_on_sigterm(
         code = process.stop(timeout_s=30)
     assert code == 0  # SIGTERM ends `vtam serve-policy` cleanly
     assert process.pid is not None and process.url is not None and process.url.startswith("ws://127.0.0.1:")
+    # an app that dies (even by SIGKILL) closes the child's standard input: the child ends with it
+    orphan = PolicyProcess(tiny_checkpoints[1], timeout_s=240)
+    orphan.start()
+    assert orphan._proc is not None and orphan._proc.stdin is not None
+    orphan._proc.stdin.close()
+    assert orphan._proc.wait(timeout=30) == 0, list(orphan._output)
+    orphan.stop()
     with pytest.raises(
         PolicyError, match=r"cannot load the policy: `vtam serve-policy` exited.*no checkpoint"
     ):

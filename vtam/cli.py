@@ -257,7 +257,17 @@ class Convert:
             )
             report = convert(sources, self.dataset, options, progress=_progress)
         except (EpisodeError, ValueError, RuntimeError, OSError) as e:
-            print(f"\nerror: {e}\nthe dataset at {self.dataset} was left as it was", file=sys.stderr)
+            where = "".join(f" ({note})" for note in getattr(e, "__notes__", []))  # `convert` names the file
+            print(f"\nerror: {e}{where}\nthe dataset at {self.dataset} was left as it was", file=sys.stderr)
+            return 2
+        except Exception as e:
+            # a defect, not bad input: the operator still gets a message that names the file, not a traceback
+            where = "".join(f" ({note})" for note in getattr(e, "__notes__", []))
+            print(
+                f"\nerror: unexpected {type(e).__name__}: {e}{where}\nthe dataset at {self.dataset} was left as it "
+                "was; please report this, with the file it names",
+                file=sys.stderr,
+            )
             return 2
         except KeyboardInterrupt:
             print(f"\ninterrupted: the dataset at {self.dataset} was left as it was", file=sys.stderr)
@@ -363,7 +373,7 @@ def train_main(args: list[str]) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("interrupted: a checkpoint was saved; continue with --resume", file=sys.stderr)
+        print("interrupted (the line above says what was saved); continue with --resume", file=sys.stderr)
         return 130
     print(f"done: {last}")
     return 0

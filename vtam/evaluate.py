@@ -233,6 +233,8 @@ class ServePolicy:
     """Where the model runs (cpu, cuda, cuda:1)."""
     denoise_steps: int = 10
     """Denoising steps of the action expert per chunk."""
+    exit_with_stdin: bool = False
+    """End when standard input closes: the app's child server ends with the app, even one killed with SIGKILL."""
 
     def run(self) -> int:
         from train.policy import TOKEN_ENV, is_loopback
@@ -270,6 +272,15 @@ class ServePolicy:
         # SIGTERM (how the app's Evaluate view and service managers stop it) ends it as cleanly as Ctrl-C
         stop = threading.Event()
         previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+        if self.exit_with_stdin:
+
+            def watch() -> None:
+                # the raw descriptor: a thread blocked in sys.stdin's buffered reader aborts the interpreter's exit
+                while os.read(0, 4096):
+                    pass  # end of input: the parent has gone
+                stop.set()
+
+            threading.Thread(target=watch, name="stdin-watch", daemon=True).start()
         print(f"serving {policy.spec.checkpoint} at ws://{self.host}:{server.port}", flush=True)
         try:
             while not stop.wait(1.0):

@@ -68,10 +68,11 @@ class PolicyProcess:
     def start(self, progress: Callable[[str], None] = lambda _text: None) -> RemotePolicy:
         """Start the child, wait for it to serve, connect. `progress` hears how long it has been loading."""
         argv = [*self.command, "--checkpoint", str(self.checkpoint), "--port", "0", "--device", self.device]
+        argv.append("--exit-with-stdin")  # the pipe closes when the app ends, however it ends
         try:
             self._proc = proc = subprocess.Popen(
                 argv,
-                stdin=subprocess.DEVNULL,
+                stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
                 stderr=subprocess.PIPE,
                 text=True,
@@ -157,4 +158,7 @@ class PolicyProcess:
                 proc.wait(timeout=10.0)
         for reader in self._readers:
             reader.join(timeout=2.0)
+        if proc.stdin is not None:
+            with contextlib.suppress(OSError):
+                proc.stdin.close()
         return proc.returncode
