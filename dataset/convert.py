@@ -100,6 +100,7 @@ class Prepared:
     force: np.ndarray  # (M, 3)
     capture_ns: np.ndarray  # (M, 5)
     force_info: dict[str, Any]
+    shapes: dict[str, tuple[int, int]]  # (height, width) per image stream, measured on its frames
 
 
 @dataclass
@@ -198,7 +199,9 @@ def prepare(path: Path, options: ConvertOptions) -> Prepared:
     episode = read_episode(path)
     sha = sha256_file(path)
     streams = episode.streams
-    grid = make_grid(*common_span({name: s.capture_ns for name, s in streams.items()}), fps=options.fps)
+    start, end = common_span({name: s.capture_ns for name, s in streams.items()})
+    _check_span(path, episode, end - start, options.fps)
+    grid = make_grid(start, end, fps=options.fps)
     if len(grid) < 2:
         raise EpisodeError(f"{path}: the streams overlap for less than one frame; nothing to convert")
 
@@ -243,6 +246,7 @@ def prepare(path: Path, options: ConvertOptions) -> Prepared:
         ],
         axis=1,
     ).astype(np.int64)
+    shapes = _frame_shapes(episode, {name: safe[name][0] for name in IMAGE_TOPICS})
     t_read = time.perf_counter()
 
     method = options.force_method or virtual_force.DEFAULT_METHOD
@@ -257,7 +261,7 @@ def prepare(path: Path, options: ConvertOptions) -> Prepared:
         outcome=episode.outcome,
         sync=episode.sync,
         recovered=episode.recovered,
-        warnings=episode.warnings,
+        warnings=episode.warnings + _declared_shape_warnings(episode, shapes),
         gaps=report.describe(),
         spans=spans,
         ticks=len(grid),
@@ -267,7 +271,48 @@ def prepare(path: Path, options: ConvertOptions) -> Prepared:
         force=force.astype(np.float32),
         capture_ns=capture,
         force_info=force_info,
+        shapes=shapes,
     )
+
+
+# A grid this many times longer than the densest stream has samples is no recording but a clock that jumped
+# (one sample stamped days away); building it would take minutes and gigabytes for nothing.
+MAX_TICKS_PER_SAMPLE = 10
+
+
+def _check_span(path: Path, episode: Episode, span_ns: int, fps: int) -> None:
+    """Refuse a grid the samples could not fill, before building it."""
+    samples = max(len(s.capture_ns) for s in episode.streams.values())
+    if span_ns / 1e9 * fps > MAX_TICKS_PER_SAMPLE * samples + 10 * fps:
+        longest = max(episode.streams, key=lambda n: int(np.ptp(episode.streams[n].capture_ns)))
+        seconds = np.ptp(episode.streams[longest].capture_ns) / 1e9
+        raise EpisodeError(
+            f"{path}: the streams' capture times span {span_ns / 1e9:.0f} s but the densest stream has only "
+            f"{samples} samples ({longest} spans {seconds:.0f} s): a clock jumped while recording (check the rig's "
+            "clock sync); this episode cannot be converted as it is"
+        )
+
+
+def _frame_shapes(episode: Episode, first: dict[str, int]) -> dict[str, tuple[int, int]]:
+    """(height, width) of each image stream, from a frame it holds: the dataset's features follow the data,
+    not what the sidecar says (`decode_ticks` then holds every frame of a stream to that size)."""
+    wanted = {IMAGE_TOPICS[name]: [int(episode.streams[name].position[i])] for name, i in first.items()}
+    frames = next(decode_ticks(episode.path, wanted))
+    return {
+        name: (frames[IMAGE_TOPICS[name]].shape[0], frames[IMAGE_TOPICS[name]].shape[1]) for name in first
+    }
+
+
+def _declared_shape_warnings(episode: Episode, shapes: dict[str, tuple[int, int]]) -> list[str]:
+    declared = {s.get("name"): s for s in episode.info.get("streams", []) if isinstance(s, dict)}
+    out = []
+    for name, (height, width) in shapes.items():
+        s = declared.get(name, {})
+        if s.get("height") and s.get("width") and (int(s["height"]), int(s["width"])) != (height, width):
+            out.append(
+                f"{name}: the episode says {s['width']}x{s['height']}, its frames are {width}x{height}"
+            )
+    return out
 
 
 class _Dropped(Exception):
@@ -416,8 +461,7 @@ def convert(
     options = options or ConvertOptions()
     t0 = time.perf_counter()
     report = ConvertReport(dataset=root, episodes=[])
-    existing = read_index(root)
-    known = {r["sha256"] for r in existing}
+    known = {r["sha256"] for r in read_index(root)}  # read again once the writer holds the lock
     todo: list[Path] = []
     seen: set[Path] = set()
     for source in sources:
@@ -427,7 +471,7 @@ def convert(
         seen.add(source)
         todo.append(source)
     workers = options.workers or max(1, os.cpu_count() or 1)
-    records = list(existing)
+    records: list[dict[str, Any]] = []
     timings = {"read_align": 0.0, "virtual_force": 0.0, "decode": 0.0, "write": 0.0}
     # spawn, not fork: the parent runs threads (lerobot's encoders), and forking a threaded process can deadlock
     context = multiprocessing.get_context("spawn")
@@ -445,10 +489,13 @@ def convert(
                 if progress is not None:
                     progress(source.name, n, len(futures))
                 continue
-            except EpisodeError as e:
-                for _, other in futures:
-                    other.cancel()
-                report.episodes.append(EpisodeOutcome(source, "failed", str(e)))
+            except ValueError as e:  # EpisodeError, or bad data the reader let through
+                error = _refuse(report, futures, source, e)
+                if error is e:
+                    raise
+                raise error from e
+            except Exception as e:
+                e.add_note(f"while preparing {source}")
                 raise
             if prepared.sha256 in known:
                 report.episodes.append(EpisodeOutcome(source, "skipped", "already in the dataset"))
@@ -457,26 +504,44 @@ def convert(
                 continue
             timings["read_align"] += prepared.force_info["read_align_seconds"]
             timings["virtual_force"] += prepared.force_info["seconds"]
-            if writer is None:
-                spec = features(**_shapes(prepared), action_space=options.action_space)
-                writer = stack.enter_context(
-                    DatasetWriter(
-                        root,
-                        spec,
-                        fps=options.fps,
-                        codec=options.codec,
-                        preset=options.preset,
-                        crf=options.crf,
-                    )
-                )
             notes = [f"recovered: {prepared.recovered}" if prepared.recovered else "", *prepared.warnings]
             outcome = EpisodeOutcome(source, "converted", "; ".join(filter(None, notes)))
             t_write = time.perf_counter()
-            for span in prepared.spans:
-                index = writer.add_episode(frames_of(prepared, span, timings), task=prepared.task)
-                outcome.dataset_episodes.append(index)
-                outcome.frames += len(span)
-                records.append(_record(prepared, index, span, __version__))
+            try:
+                if writer is None:
+                    spec = features(**prepared.shapes, action_space=options.action_space)
+                    writer = stack.enter_context(
+                        DatasetWriter(
+                            root,
+                            spec,
+                            fps=options.fps,
+                            codec=options.codec,
+                            preset=options.preset,
+                            crf=options.crf,
+                        )
+                    )
+                    # another conversion may have committed while this one prepared: under the writer's lock the
+                    # index is read again, so its episodes keep their records and are not converted twice
+                    records = read_index(root)
+                    known = {r["sha256"] for r in records}
+                    if prepared.sha256 in known:
+                        report.episodes.append(EpisodeOutcome(source, "skipped", "already in the dataset"))
+                        if progress is not None:
+                            progress(source.name, n, len(futures))
+                        continue
+                for span in prepared.spans:
+                    index = writer.add_episode(frames_of(prepared, span, timings), task=prepared.task)
+                    outcome.dataset_episodes.append(index)
+                    outcome.frames += len(span)
+                    records.append(_record(prepared, index, span, __version__))
+            except ValueError as e:  # a frame that is not what the dataset holds, or an undecodable one
+                error = _refuse(report, futures, source, e)
+                if error is e:
+                    raise
+                raise error from e
+            except Exception as e:
+                e.add_note(f"while writing {source}")
+                raise
             timings["write"] += time.perf_counter() - t_write
             known.add(prepared.sha256)
             report.episodes.append(outcome)
@@ -491,15 +556,17 @@ def convert(
     return report
 
 
-def _shapes(prepared: Prepared) -> dict[str, tuple[int, int]]:
-    info = prepared.info
-    streams = {s.get("name"): s for s in info.get("streams", []) if isinstance(s, dict)}
-    out = {}
-    for name in ("front", "wrist", "tactile"):
-        s = streams.get(name, {})
-        if s.get("height") and s.get("width"):
-            out[name] = (int(s["height"]), int(s["width"]))
-    return out
+def _refuse(
+    report: ConvertReport, futures: list[tuple[Path, Any]], source: Path, error: ValueError
+) -> EpisodeError:
+    """Stop the conversion at `source`: cancel what is queued, record the failure, and return the error to
+    raise, an `EpisodeError` that names the file (the dataset is then left as it was, by `DatasetWriter`)."""
+    for _, other in futures:
+        other.cancel()
+    if not isinstance(error, EpisodeError):
+        error = EpisodeError(f"{source}: cannot convert it ({type(error).__name__}: {error})")
+    report.episodes.append(EpisodeOutcome(source, "failed", str(error)))
+    return error
 
 
 def span_success(prepared: Prepared, span: Span) -> bool | None:

@@ -7,12 +7,15 @@ the episode's length.
 
 Damaged input gets an `EpisodeError` naming the file and what is wrong with it. A truncated episode (no
 footer, e.g. the recorder was killed) is recovered first, in place with the original kept aside, and says so.
+Every channel of a required topic must carry its protobuf schema; a sample holding a non-finite number (a
+sensor glitch) is dropped with a warning, so the gap policy decides about the hole instead of a NaN reaching the
+dataset; the frames of an image stream must all have one size.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -125,7 +128,7 @@ def decode_frames(path: Path, topic: str, positions: Sequence[int]) -> Iterator[
         yield frames[topic]
 
 
-def decode_ticks(path: Path, positions: dict[str, Sequence[int]]) -> Iterator[dict[str, np.ndarray]]:
+def decode_ticks(path: Path, positions: Mapping[str, Sequence[int]]) -> Iterator[dict[str, np.ndarray]]:
     """Per tick, the decoded image of every topic at the given file positions (all topics equally long).
 
     One front-to-back pass over all the topics together (the chunks are read once, not once per topic),
@@ -143,6 +146,7 @@ def decode_ticks(path: Path, positions: dict[str, Sequence[int]]) -> Iterator[di
     pending: dict[str, dict[int, bytes]] = {topic: {} for topic in wanted}
     recent: dict[str, dict[int, np.ndarray]] = {topic: {} for topic in wanted}
     seen = dict.fromkeys(wanted, -1)
+    sizes: dict[str, tuple[int, tuple[int, ...]]] = {}  # topic -> (first frame decoded, its shape)
     with path.open("rb") as f:
         reader = make_reader(f)
         messages = reader.iter_messages(topics=list(wanted), log_time_order=True)
@@ -166,6 +170,12 @@ def decode_ticks(path: Path, positions: dict[str, Sequence[int]]) -> Iterator[di
                     frame = _decode_compressed(pending[topic].pop(key))
                 except ValueError as e:
                     raise EpisodeError(f"{path}: {topic} frame {key} is damaged: {e}") from e
+                first, shape = sizes.setdefault(topic, (key, frame.shape))
+                if frame.shape != shape:
+                    raise EpisodeError(
+                        f"{path}: {topic} frames differ in size (frame {first} is {_size(shape)}, frame {key} "
+                        f"{_size(frame.shape)}); one stream must keep one image size"
+                    )
                 cache = recent[topic]
                 cache[key] = frame
                 if len(cache) > 4:
@@ -174,11 +184,20 @@ def decode_ticks(path: Path, positions: dict[str, Sequence[int]]) -> Iterator[di
             yield out
 
 
+def _size(shape: tuple[int, ...]) -> str:
+    return f"{shape[1]}x{shape[0]}" if len(shape) >= 2 else str(shape)
+
+
 def _decode_compressed(payload: bytes) -> np.ndarray:
+    """The RGB image of a serialized CompressedImage; ValueError if either layer does not decode."""
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from google.protobuf.message import DecodeError
 
     msg = CompressedImage()
-    msg.ParseFromString(payload)
+    try:
+        msg.ParseFromString(payload)
+    except DecodeError as e:  # not a ValueError: without this it would escape as a crash
+        raise ValueError(f"not a CompressedImage message ({e})") from e
     return decode_image(msg.data)
 
 
@@ -207,8 +226,10 @@ def read_episode(path: Path, *, recover_truncated: bool = True) -> Episode:
         recovered = report.summary()
     try:
         return _read(path, recovered)
-    except EpisodeError:
-        raise
+    except EpisodeError as e:
+        if recovered is None:
+            raise
+        raise EpisodeError(f"{e} (the file was damaged: {recovered})") from e
     except (McapError, OSError, ValueError, KeyError) as e:
         raise EpisodeError(
             f"{path}: cannot read it ({type(e).__name__}: {e}); the file may be damaged"
@@ -221,52 +242,65 @@ def _read(path: Path, recovered: str | None) -> Episode:
         summary = reader.get_summary()
         if summary is None:
             raise EpisodeError(f"{path}: it has no summary section; run `vtam record --recover {path}`")
-        topics = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
-        for topic, schema in REQUIRED_SCHEMAS.items():
-            if topic not in topics:
-                raise EpisodeError(
-                    f"{path}: missing stream {topic}; this episode cannot be converted without it"
-                )
-            if topics[topic] != schema:
-                raise EpisodeError(f"{path}: {topic} has schema {topics[topic]}, expected {schema}")
+        _check_channels(path, summary)
+        topics = {c.topic for c in summary.channels.values()}
         metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        warnings: list[str] = []
         reference = None
         if "/tactile/reference" in topics:
             for _, _, message in reader.iter_messages(topics=["/tactile/reference"]):
-                reference = _decode_compressed(message.data)  # the last one taken wins
+                try:
+                    reference = _decode_compressed(message.data)  # the last one taken wins
+                except ValueError as e:
+                    warnings.append(f"tactile reference frame damaged, not used ({e})")
         times: dict[str, tuple[list[int], list[int], list[int]]] = {}
         arm: dict[str, list[Any]] = {"joints": [], "velocities": [], "tcp_position": [], "tcp_quat": []}
-        grip: dict[str, list[float]] = {"position": [], "target": []}
+        grip: dict[str, list[Any]] = {"position": [], "target": []}
         tele: dict[str, list[Any]] = {"tcp_position": [], "tcp_quat": [], "gripper": [], "sent_joints": []}
         image_topics = set(IMAGE_TOPICS.values())
         stream_of = {t: t.split("/")[1] for t in REQUIRED_SCHEMAS}
         for name in stream_of.values():
             times[name] = ([], [], [])
+        not_finite: dict[str, int] = {}  # samples dropped per stream
+        columns: dict[str, list[Any]]
         wanted = list(REQUIRED_SCHEMAS)
         # images are only timed in this pass (no protobuf decode of the large payloads)
         for _, channel, message in reader.iter_messages(topics=wanted, log_time_order=True):
             topic = channel.topic
-            t = times[stream_of[topic]]
+            name = stream_of[topic]
+            if topic not in image_topics:
+                decoded = _decode(topic, message.data, path)
+                if topic == "/arm/state":
+                    sample = {
+                        "joints": _vec(decoded.joints, 6, path, topic),
+                        "velocities": _vec(decoded.joint_velocities, 6, path, topic),
+                        "tcp_position": _vec(decoded.tcp_position, 3, path, topic),
+                        "tcp_quat": _vec(decoded.tcp_orientation, 4, path, topic),
+                    }
+                    columns = arm
+                elif topic == "/gripper/state":
+                    sample = {"position": decoded.position, "target": decoded.target}
+                    columns = grip
+                else:
+                    sample = {
+                        "tcp_position": _vec(decoded.tcp_position, 3, path, topic),
+                        "tcp_quat": _vec(decoded.tcp_orientation, 4, path, topic),
+                        "gripper": decoded.gripper,
+                    }
+                    if len(decoded.sent_joints):
+                        sample["sent_joints"] = _vec(decoded.sent_joints, 6, path, topic)
+                    columns = tele
+                if not all(np.isfinite(v).all() for v in sample.values()):
+                    not_finite[name] = not_finite.get(name, 0) + 1
+                    continue
+                if columns is tele:  # NaN: the driver rejected the command and sent nothing
+                    sample.setdefault("sent_joints", [np.nan] * 6)
+                for key, value in sample.items():
+                    columns[key].append(value)
+            t = times[name]
             t[0].append(message.publish_time)
             t[1].append(message.log_time)
             t[2].append(message.sequence)
-            if topic in image_topics:
-                continue
-            decoded = _decode(summary.schemas[channel.schema_id].name, message.data, path, topic)
-            if topic == "/arm/state":
-                arm["joints"].append(_vec(decoded.joints, 6, path, topic))
-                arm["velocities"].append(_vec(decoded.joint_velocities, 6, path, topic))
-                arm["tcp_position"].append(_vec(decoded.tcp_position, 3, path, topic))
-                arm["tcp_quat"].append(_vec(decoded.tcp_orientation, 4, path, topic))
-            elif topic == "/gripper/state":
-                grip["position"].append(decoded.position)
-                grip["target"].append(decoded.target)
-            else:
-                tele["tcp_position"].append(_vec(decoded.tcp_position, 3, path, topic))
-                tele["tcp_quat"].append(_vec(decoded.tcp_orientation, 4, path, topic))
-                tele["gripper"].append(decoded.gripper)
-                sent = decoded.sent_joints
-                tele["sent_joints"].append(_vec(sent, 6, path, topic) if len(sent) else [np.nan] * 6)
     streams = {name: Stream.build(*t) for name, t in times.items()}
     episode = Episode(
         path=path,
@@ -278,19 +312,49 @@ def _read(path: Path, recovered: str | None) -> Episode:
         teleop=_sorted(streams["teleop"], tele),
         recovered=recovered,
         tactile_reference=reference,
+        warnings=warnings,
     )
     for name, stream in streams.items():
         if len(stream.capture_ns) == 0:
-            raise EpisodeError(f"{path}: stream {name} has no samples; check that the device was streaming")
+            dropped = f" ({not_finite[name]} dropped for non-finite values)" if name in not_finite else ""
+            raise EpisodeError(
+                f"{path}: stream {name} has no samples{dropped}; check that the device was streaming"
+            )
         if stream.reordered:
             episode.warnings.append(f"{name}: {stream.reordered} capture times went backwards (sorted)")
+    for name, count in not_finite.items():
+        episode.warnings.append(f"{name}: {count} sample(s) holding NaN or infinity dropped")
     return episode
 
 
-def _decode(schema: str, data: bytes, path: Path, topic: str) -> Any:
+def _check_channels(path: Path, summary: Any) -> None:
+    """Every channel of a required topic carries protobuf messages of its schema (a topic may have several
+    channels; their messages are merged, so each must be right)."""
+    found: set[str] = set()
+    for channel in summary.channels.values():
+        expected = REQUIRED_SCHEMAS.get(channel.topic)
+        if expected is None:
+            continue
+        found.add(channel.topic)
+        schema = summary.schemas.get(channel.schema_id)
+        name = schema.name if schema is not None else f"id {channel.schema_id} (not in the file)"
+        if name != expected:
+            raise EpisodeError(f"{path}: {channel.topic} has schema {name}, expected {expected}")
+        encodings = (channel.message_encoding, schema.encoding if schema is not None else "")
+        if encodings != ("protobuf", "protobuf"):
+            raise EpisodeError(
+                f"{path}: {channel.topic} is encoded as {encodings[0]!r} (schema {encodings[1]!r}), expected "
+                f"protobuf; it was not written by `vtam record`"
+            )
+    for topic in REQUIRED_SCHEMAS:
+        if topic not in found:
+            raise EpisodeError(f"{path}: missing stream {topic}; this episode cannot be converted without it")
+
+
+def _decode(topic: str, data: bytes, path: Path) -> Any:
     from collect.recorder.messages import ArmStateMsg, GripperStateMsg, TeleopCommandMsg
 
-    cls = {"vtam.ArmState": ArmStateMsg, "vtam.GripperState": GripperStateMsg}.get(schema, TeleopCommandMsg)
+    cls = {"/arm/state": ArmStateMsg, "/gripper/state": GripperStateMsg}.get(topic, TeleopCommandMsg)
     msg = cls()
     try:
         msg.ParseFromString(data)

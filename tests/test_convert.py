@@ -296,3 +296,23 @@ def _copy_without(source: Path, target: Path, topic: str) -> None:
                     message.sequence,
                 )
         writer.finish()
+
+
+def test_a_conversion_that_commits_while_another_prepares_keeps_its_records(
+    recordings: dict[str, list[Path]], tmp_path: Path
+) -> None:
+    root = tmp_path / "ds"
+    first, second = recordings["main"]
+    convert([first], root, FAST)
+    inside: list[object] = []
+
+    def progress(name: str, done: int, total: int) -> None:
+        # the outer conversion has read the index and skipped `first`, and holds no lock yet: another one
+        # converts `more` and commits in between
+        if not inside:
+            inside.append(convert(recordings["more"], root, FAST))
+
+    convert([first, second], root, FAST, progress=progress)
+    sources = sorted(Path(r["source"]).name for r in read_index(root))
+    assert sources == sorted(p.name for p in [first, second, *recordings["more"]])
+    assert load(root).meta.total_episodes == len(read_index(root)) == 3
