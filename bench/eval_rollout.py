@@ -2,6 +2,7 @@
 
     .venv/bin/python -m bench.eval_rollout                         # builds a tiny stage-II checkpoint first
     .venv/bin/python -m bench.eval_rollout --checkpoint RUN --device cuda --trials 3
+    .venv/bin/python -m bench.eval_rollout --oracle --seconds 20   # the pipeline alone, paper-sized observations
 
 Without --checkpoint it records two 3 s sim demos, converts them and trains the `tiny` preset 2 steps per
 stage (about a minute here), as the tests do. It then runs `--trials` trials on the simulated rig twice: with
@@ -17,6 +18,7 @@ import dataclasses
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import tyro
@@ -33,6 +35,21 @@ class Args:
     trials: int = 2
     seconds: float = 8.0  # per trial
     replan_s: float = 1.0
+    oracle: bool = False  # instead of a checkpoint: the sim's oracle, sent the paper's observation (3 views,
+    # 4 memory frames 8 apart, full size): the rollout pipeline's own cost, with a 54-step chunk
+
+
+class SeesEverything:
+    """The oracle policy, asked with the observation a paper-preset policy gets (it ignores the images)."""
+
+    def __init__(self, oracle: Any) -> None:
+        self.oracle = oracle
+        self.spec = dataclasses.replace(
+            oracle.spec, views=("front", "wrist", "tactile"), memory_frames=4, memory_stride=8
+        )
+
+    def predict(self, observation: Any) -> Any:
+        return self.oracle.predict(observation)
 
 
 def tiny_checkpoint(root: Path) -> Path:
@@ -73,11 +90,45 @@ def report(mode: str, done: list[TrialResult]) -> None:
     )
 
 
+def oracle_runs(args: Args, root: Path, settings: RecorderSettings) -> None:
+    from collect.eval.oracle import OraclePolicy
+    from train.policy import PolicyServer, RemotePolicy
+
+    plan = EvalPlan(out=root / "local", trials=args.trials, seconds=args.seconds, replan_s=args.replan_s)
+    print(f"the sim's oracle, sent 3 full-size views with 4 memory frames; replan every {args.replan_s:g} s")
+
+    def local(rig: Any) -> Any:
+        return SeesEverything(OraclePolicy(rig.devices["arm"].world))
+
+    done = run_evaluation(plan, local, settings=settings, log=lambda s: None)
+    report("local", done)
+    servers: list[Any] = []
+
+    def remote(rig: Any) -> Any:
+        servers.append(PolicyServer(local(rig), port=0).start())
+        return RemotePolicy(f"ws://127.0.0.1:{servers[-1].port}")
+
+    try:
+        done += (
+            more := run_evaluation(
+                dataclasses.replace(plan, out=root / "remote"), remote, settings=settings, log=lambda s: None
+            )
+        )
+        report("remote", more)
+    finally:
+        for server in servers:
+            server.stop()
+    print(f"sim verdicts: {[r.verdict for r in done]}")
+
+
 def main(args: Args) -> None:
     from train.policy import LocalPolicy, PolicyServer, RemotePolicy
 
     settings = RecorderSettings(min_free_bytes=1 << 26)
     with tempfile.TemporaryDirectory(prefix="vtam-bench-eval-") as tmp:
+        if args.oracle:
+            oracle_runs(args, Path(tmp), settings)
+            return
         root = Path(tmp)
         checkpoint = args.checkpoint or tiny_checkpoint(root)
         policy = LocalPolicy(checkpoint, device=args.device, denoise_steps=args.denoise_steps)
