@@ -120,21 +120,19 @@ def _record(
         judge = next((d for d in rig.devices.values() if isinstance(d, GroundTruth)), None)
         for index in range(plan.episodes):
             rig.start_episode(index, seed=plan.seed * 100_003 + index)
-            start = now_ns()
-            path = plan.out / f"{episode_stem(plan.task, start, index)}.mcap"
-            info = EpisodeInfo(
-                episode_id=uuid.uuid4().hex,
+            path, missing = begin_episode(
+                recorder,
+                rig,
+                references,
+                plan.out,
                 task=plan.task,
                 instruction=plan.instruction,
                 operator=plan.operator,
-                rig=rig_config.to_dict(),
-                software_version=__version__,
-                start_time_ns=start,
+                rig_config=rig_config,
+                index=index,
                 extra={"kind": "demo", "index": str(index), "seed": str(plan.seed), **plan.extra},
+                planned_seconds=plan.seconds,
             )
-            info.extra.update(references.episode_extra())
-            recorder.start(path, info, planned_seconds=plan.seconds, calibrations=rig.calibrations())
-            missing = references.write_into(recorder)
             if plan.calibrate_tactile and missing:  # no session reference could be taken: the old way
                 _store_tactile_reference(rig, recorder, missing)
             log(f"[{index + 1}/{plan.episodes}] recording {path.name} for {plan.seconds:g} s")
@@ -160,6 +158,39 @@ def _record(
                 break
             if plan.reset_seconds > 0 and index + 1 < plan.episodes:
                 time.sleep(plan.reset_seconds)
+
+
+def begin_episode(
+    recorder: Recorder,
+    rig: Rig,
+    references: SessionReferences,
+    out: Path,
+    *,
+    task: str,
+    instruction: str,
+    operator: str,
+    rig_config: RigConfig,
+    index: int,
+    extra: dict[str, str],
+    planned_seconds: float,
+) -> tuple[Path, list[str]]:
+    """Start recording episode `index` into `out`: its file, its EpisodeInfo (with `extra`), the cameras'
+    calibrations and the session's tactile references. Returns the file and the tactile streams that have no
+    session reference."""
+    start = now_ns()
+    path = out / f"{episode_stem(task, start, index)}.mcap"
+    info = EpisodeInfo(
+        episode_id=uuid.uuid4().hex,
+        task=task,
+        instruction=instruction,
+        operator=operator,
+        rig=rig_config.to_dict(),
+        software_version=__version__,
+        start_time_ns=start,
+        extra={**extra, **references.episode_extra()},
+    )
+    recorder.start(path, info, planned_seconds=planned_seconds, calibrations=rig.calibrations())
+    return path, references.write_into(recorder)
 
 
 def session_references(

@@ -6,25 +6,11 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from collect.eval.results import trials_from_folders
-from train.policy import Chunk, Observation, PolicyServer, PolicySpec
-
-
-class Still:
-    spec = PolicySpec(
-        views=("front", "wrist", "tactile"),
-        memory_frames=1,
-        memory_stride=8,
-        horizon=54,
-        checkpoint="still/step_000003",
-    )
-
-    def predict(self, observation: Observation) -> Chunk:
-        action = np.tile(np.r_[observation.state[:6], 1.0], (54, 1))
-        return Chunk(action, np.zeros((54, 3)), np.zeros((54, 16)), latency_s=0.001)
+from tests.policies import Still
+from train.policy import PolicyServer
 
 
 def vtam(*args: str) -> subprocess.CompletedProcess[str]:
@@ -34,7 +20,7 @@ def vtam(*args: str) -> subprocess.CompletedProcess[str]:
 
 
 def test_vtam_eval_runs_a_served_policy_on_the_sim_rig_and_prints_the_table(tmp_path: Path) -> None:
-    server = PolicyServer(Still(), port=0).start()
+    server = PolicyServer(Still(checkpoint="still/step_000003"), port=0).start()
     try:
         out = tmp_path / "eval"
         url = f"ws://127.0.0.1:{server.port}"
@@ -118,7 +104,7 @@ autopilot = false
 def test_with_a_rig_the_operator_resets_and_labels_each_trial_at_the_console(tmp_path: Path) -> None:
     rig = tmp_path / "rig.toml"
     rig.write_text(RIG_WITHOUT_JUDGE)  # sim devices, but nothing that knows the truth: as on a real rig
-    server = PolicyServer(Still(), port=0).start()
+    server = PolicyServer(Still(checkpoint="still/step_000003"), port=0).start()
     try:
         url = f"ws://127.0.0.1:{server.port}"
         out = tmp_path / "eval"

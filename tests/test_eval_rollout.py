@@ -19,6 +19,7 @@ from collect.recorder.episode import read_sidecar
 from collect.recorder.recorder import RecorderSettings
 from collect.rig import Rig
 from dataset.episode import read_episode
+from tests.policies import Still
 from train.policy import Chunk, Observation, PolicySpec
 
 SPEC = PolicySpec(
@@ -171,26 +172,10 @@ def test_a_failing_or_malformed_policy_raises_out_of_the_control_tick() -> None:
         _drive(pilot, 3)
 
 
-class Still:
-    """Holds the arm at its current joints with the gripper open: it never picks anything up."""
-
-    spec = PolicySpec(
-        views=("front", "tactile"),
-        memory_frames=1,
-        memory_stride=8,
-        horizon=54,
-        checkpoint="still/step_000000",
-    )
-
-    def predict(self, observation: Observation) -> Chunk:
-        action = np.tile(np.r_[observation.state[:6], 1.0], (54, 1))
-        return Chunk(action, np.zeros((54, 3)), np.zeros((54, 16)), latency_s=0.001)
-
-
 def test_trials_on_the_sim_rig_are_recorded_as_evaluation_episodes(tmp_path: Path) -> None:
     out = tmp_path / "eval"
     plan = EvalPlan(out=out, trials=2, seconds=1.5, seed=7, label="still")
-    done = run_evaluation(plan, Still(), settings=SETTINGS, log=lambda line: None)
+    done = run_evaluation(plan, Still(views=("front", "tactile")), settings=SETTINGS, log=lambda line: None)
     assert [r.seed for r in done] == [7, 8] and all(r.success is False for r in done)
     sidecar = read_sidecar(done[0].episode.path)
     assert sidecar is not None
@@ -318,7 +303,9 @@ class Operator(TrialControl):
 def test_the_operator_pauses_resumes_and_takes_over_mid_trial(tmp_path: Path) -> None:
     operator = Operator()
     plan = EvalPlan(out=tmp_path / "eval", trials=1, seconds=2.6)
-    (trial,) = run_evaluation(plan, Still(), settings=SETTINGS, control=operator, log=lambda line: None)
+    (trial,) = run_evaluation(
+        plan, Still(views=("front", "tactile")), settings=SETTINGS, control=operator, log=lambda line: None
+    )
 
     def sources(start: float, end: float) -> set[str]:
         return {source for t, source in operator.sources if start <= t < end}

@@ -25,6 +25,7 @@ from collect.recorder.episode import read_sidecar
 from collect.recorder.recorder import RecorderSettings
 from collect.session import wait_until_live
 from collect.sim.world import SimWorld
+from tests.policies import Still
 from train.policy import Chunk, Observation, PolicyServer, PolicySpec
 from web.evaluate import Evaluation
 from web.paths import DataRoot
@@ -33,32 +34,7 @@ from web.record import NotAllowed, RecordSession, Setup, app_rig
 from web.train import TrainJobs
 
 SETTINGS = RecorderSettings(min_free_bytes=1 << 20, planned_margin=0, reserve_bytes=1 << 20)
-SPEC = PolicySpec(
-    views=("front", "wrist", "tactile"),
-    memory_frames=1,
-    memory_stride=8,
-    horizon=54,
-    checkpoint="fake/step_000001",
-)
-
-
-class Still:
-    """Holds the arm at its current joints with the gripper open; with `drift` it turns the base joint slowly."""
-
-    def __init__(self, *, drift: float = 0.0) -> None:
-        self.drift = drift  # rad per action
-        self.calls = 0
-
-    @property
-    def spec(self) -> PolicySpec:
-        return SPEC
-
-    def predict(self, observation: Observation) -> Chunk:
-        self.calls += 1
-        assert set(observation.images) == set(SPEC.views) and observation.images["front"].shape[0] == 2
-        action = np.tile(np.r_[observation.state[:6], 1.0], (SPEC.horizon, 1))
-        action[:, 0] += self.drift * np.arange(1, SPEC.horizon + 1)
-        return Chunk(action, np.zeros((SPEC.horizon, 3)), np.zeros((SPEC.horizon, 16)), latency_s=0.001)
+CHECKPOINT = "fake/step_000001"  # what the fake policies call themselves
 
 
 class Oracle:
@@ -146,7 +122,7 @@ def _joints(session: RecordSession) -> np.ndarray:
 def test_a_trial_records_to_its_time_limit_and_scores_when_kept(
     session: RecordSession, evaluation: Evaluation
 ) -> None:
-    policy = Still()
+    policy = Still(checkpoint=CHECKPOINT)
     with serve(policy) as server:
         with pytest.raises(NotAllowed, match="load a policy first"):
             evaluation.start_trial("a")
@@ -208,7 +184,7 @@ def test_a_trial_records_to_its_time_limit_and_scores_when_kept(
 def test_pause_holds_the_arm_and_take_over_hands_it_to_the_target_input(
     session: RecordSession, evaluation: Evaluation
 ) -> None:
-    with serve(Still(drift=0.002)) as server:
+    with serve(Still(checkpoint=CHECKPOINT, drift=0.002)) as server:
         _load(evaluation, server)
         evaluation.configure("a", seconds=60)
         sent = _commands(session)
@@ -259,7 +235,7 @@ def test_pause_holds_the_arm_and_take_over_hands_it_to_the_target_input(
 
 
 def test_the_emergency_stop_ends_a_trial_from_any_tab(session: RecordSession, evaluation: Evaluation) -> None:
-    with serve(Still(drift=0.002)) as server:
+    with serve(Still(checkpoint=CHECKPOINT, drift=0.002)) as server:
         _load(evaluation, server)
         evaluation.start_trial("a")
         _wait(lambda: session.rig.driver is not None)
@@ -281,7 +257,7 @@ def test_the_emergency_stop_ends_a_trial_from_any_tab(session: RecordSession, ev
 def test_a_policy_server_that_dies_mid_trial_stops_the_trial_and_the_arm(
     session: RecordSession, evaluation: Evaluation
 ) -> None:
-    server = PolicyServer(Still(drift=0.002), port=0).start()
+    server = PolicyServer(Still(checkpoint=CHECKPOINT, drift=0.002), port=0).start()
     try:
         _load(evaluation, server)
         evaluation.configure("a", seconds=60)
@@ -327,7 +303,9 @@ def test_bad_policies_are_refused_with_what_to_do(
     _wait(lambda: evaluation.status().policy != "loading")
     assert "cannot reach the policy server" in evaluation.status().text
 
-    server = PolicyServer(Still(), port=0, token="s3cret").start()  # a server that wants its token
+    server = PolicyServer(
+        Still(checkpoint=CHECKPOINT), port=0, token="s3cret"
+    ).start()  # a server that wants its token
     try:
         evaluation.load("a", url=f"ws://127.0.0.1:{server.port}")
         _wait(lambda: evaluation.status().policy != "loading")

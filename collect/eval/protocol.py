@@ -13,7 +13,6 @@ from __future__ import annotations
 import getpass
 import threading
 import time
-import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,17 +20,16 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from collect import __version__
-from collect.clock import now_ns
 from collect.config import RigConfig, interactive_sim_rig
 from collect.devices import Frame, Sample, TeleopCommand, device_notes
 from collect.eval.results import results, to_csv, to_markdown, trials_from_folders
 from collect.eval.rollout import Pilot, PilotStats
 from collect.files import folder_lock, write_text_atomic
-from collect.recorder.episode import EpisodeInfo, Outcome, episode_stem
+from collect.recorder.episode import Outcome
 from collect.recorder.recorder import EpisodeResult, Recorder, RecorderSettings
 from collect.rig import Rig
 from collect.session import (
+    begin_episode,
     episode_summary,
     recover_folder,
     session_references,
@@ -251,23 +249,21 @@ def _trial(
     pilot.task = task.instruction
     limited = LimitCounter()
     rig.subscribe(limited)
-    start = now_ns()
-    path = plan.out / f"{episode_stem(task.name, start, trial)}.mcap"
-    info = EpisodeInfo(
-        episode_id=uuid.uuid4().hex,
+    begin_episode(
+        recorder,
+        rig,
+        references,
+        plan.out,
         task=task.name,
         instruction=task.instruction,
         operator=plan.operator,
-        rig=rig_config.to_dict(),
-        software_version=__version__,
-        start_time_ns=start,
+        rig_config=rig_config,
+        index=trial,
         extra=trial_extra(
             pilot.spec.checkpoint, trial=trial, seed=seed, label=plan.label, replan_s=plan.replan_s
         ),
+        planned_seconds=plan.seconds,
     )
-    info.extra.update(references.episode_extra())
-    recorder.start(path, info, planned_seconds=plan.seconds, calibrations=rig.calibrations())
-    references.write_into(recorder)
     log(f"[trial {trial + 1}/{plan.trials}] {task.name}: {pilot.spec.checkpoint} drives, seed {seed}")
     rig.drive(pilot)
     reason, notes, decided = "completed", "", None
