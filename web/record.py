@@ -4,6 +4,9 @@ The session owns the running rig and the recorder for the app's whole life, so c
 never touches an episode. An evaluation trial (web/evaluate.py's `TrialRun`) is a recording like any other,
 into the set "eval", during which a policy drives the arm: the same states, review, keep and discard.
 
+An episode a crash cut short (the app killed mid-recording) is recovered when its recording set is opened
+again and offered for review first, like one just recorded: it was never reviewed.
+
 Every method that changes something takes the calling tab's id and checks, under one lock, that the tab holds
 control and that the action is allowed in the current state: the page's disabled buttons are only a hint (any
 websocket client can press any button). The emergency stop is the exception: every tab, watching or not, may
@@ -31,7 +34,7 @@ from collect.devices import DeviceError, Frame, device_notes
 from collect.eval.protocol import write_tables
 from collect.files import FolderLockedError, folder_lock
 from collect.monitor import RigMonitor, StreamHealth
-from collect.recorder.episode import EpisodeInfo, Outcome, episode_stem
+from collect.recorder.episode import EpisodeInfo, Outcome, episode_stem, read_sidecar
 from collect.recorder.recorder import EpisodeResult, Recorder, RecorderError, RecorderSettings
 from collect.rig import GripperInput, Rig
 from collect.session import recover_folder, silence_note, silent_streams
@@ -159,6 +162,8 @@ class RecordSession:
         # the trials' folder and its lock, held from the first trial on (unless it is the recording set)
         self._eval_lock: tuple[Path, contextlib.ExitStack] | None = None
         self._listeners: list[Callable[[], None]] = []
+        # interrupted episodes recovered when the recording set was opened, each waiting for its review
+        self._recovered: list[Path] = []
         self.rig: Rig
         self.recorder: Recorder
         self.monitor: RigMonitor
@@ -227,6 +232,18 @@ class RecordSession:
         if states and self._state not in states:
             raise NotAllowed(f"not possible while {self._state}")
 
+    def _require_devices(self) -> None:
+        """Refuse to start while a device that was streaming has gone silent (unplugged): the episode would
+        stop again at once. Streams that have not delivered yet (the rig is still starting) are let through."""
+        lost = [name for name in silent_streams(self.rig) if self.rig.latest(name) is not None]
+        if lost:
+            details = self.rig.error_summary()
+            raise NotAllowed(
+                f"no data from {', '.join(lost)}"
+                + (f" ({details})" if details else "")
+                + ": reconnect it and wait until Devices shows it streaming again"
+            )
+
     # ---- the loop -----------------------------------------------------------------------------------------
     def configure(self, client: str, **changes: object) -> Setup:
         """Change the setup (only between episodes); a new recording set is locked for this app."""
@@ -246,6 +263,7 @@ class RecordSession:
             self._require(client, "idle")
             if self.rig.stopped:
                 raise NotAllowed("the emergency stop is engaged: release it first")
+            self._require_devices()
             if self._setup.countdown_s > 0:
                 self._state = "countdown"
                 self._deadline = time.monotonic() + self._setup.countdown_s
@@ -330,6 +348,7 @@ class RecordSession:
             self._require(client, "idle")
             if self.rig.stopped:
                 raise NotAllowed("the emergency stop is engaged: release it first")
+            self._require_devices()
             self._lock_eval_folder(trial.folder)
             self._trial = trial
             self._begin()
@@ -438,8 +457,16 @@ class RecordSession:
                 if failure is not None:
                     self._finish(Outcome(stop_reason="stopped"))
                 elif silent:
-                    self._finish(
-                        Outcome(stop_reason="device_error", notes=silence_note(self.rig, silent, who="app"))
+                    note = silence_note(self.rig, silent, who="app")
+                    kinds = {s.name: s.kind for s in self.rig.streams()}
+                    if any(kinds.get(name) == "arm" for name in silent):
+                        self.rig.emergency_stop()  # never command an arm whose state cannot be seen
+                    self._finish(Outcome(stop_reason="device_error", notes=note))
+                    self._changed(
+                        f"DEVICE LOST: {note.removeprefix('[app] ')}. Reconnect it and wait until Devices shows "
+                        "it streaming again"
+                        + (", then release the emergency stop" if self.rig.stopped else "")
+                        + f"; {self._review.path.name if self._review else 'the episode'} is kept: review it"
                     )
                 elif self._trial is not None and (ended := self._trial.check(self.rig)):
                     self._finish(ended)
@@ -449,7 +476,10 @@ class RecordSession:
                     details = self.rig.error_summary()
                     note = "[app] the rig stopped the arm" + (f" ({details})" if details else "")
                     self._finish(Outcome(stop_reason="device_error", notes=note))
-                    self._changed(f"EMERGENCY STOP by the rig: {details or 'see Devices'}")
+                    self._changed(
+                        f"EMERGENCY STOP by the rig: {details or 'see Devices'}. Fix the cause, then release the "
+                        "emergency stop; the episode is kept: review it"
+                    )
                 elif self.recorder.elapsed_s() >= self._setup.max_seconds:
                     self._finish(Outcome(stop_reason="completed", notes="[app] reached the maximum length"))
             elif self._state == "reset" and now >= self._deadline:
@@ -573,6 +603,9 @@ class RecordSession:
     def _after_review(self, message: str) -> None:
         self._review = None
         self._trial = None
+        if self._review_recovered():
+            self._changed(f"{message}; {self._message}")
+            return
         self._next_scene()
         if self._setup.reset_s > 0:
             self._state = "reset"
@@ -602,10 +635,45 @@ class RecordSession:
         self._folder_lock = stack
         self._references = SessionReferences(folder, self.rig)
         self._episode_index = len(list(folder.glob("*.mcap")))
-        if recovered:
-            self._message = (
-                f"recovered {len(recovered)} interrupted episode(s) in {name}: review them in Curate"
+        self._recovered = [r.path for r in recovered if not r.already_complete and read_sidecar(r.path)]
+        self._review_recovered()
+
+    def _review_recovered(self) -> bool:
+        """Offer the next episode recovered after a crash for review (label, keep or discard) like one just
+        recorded: it was never reviewed. Returns whether there was one."""
+        from dataset.episode import EpisodeError, read_episode
+
+        while self._recovered:
+            path = self._recovered.pop(0)
+            try:
+                episode = read_episode(path)
+            except (EpisodeError, OSError) as e:
+                self._message = f"cannot review the recovered {path.name}: {e}; see it in Curate"
+                continue
+            start = int(episode.info.get("start_time_ns") or 0)
+            last = max(
+                (int(s.capture_ns[-1]) for s in episode.streams.values() if len(s.capture_ns)), default=0
             )
+            outcome = episode.outcome
+            recovery = (episode.sidecar or {}).get("recovery") or ""
+            self._review = Review(
+                path=path,
+                duration_s=max(0.0, (last - start) / 1e9) if start else 0.0,
+                counts={name: len(s.capture_ns) for name, s in episode.streams.items()},
+                stop_reason=str(outcome.get("stop_reason") or "interrupted"),
+                notes="\n".join(x for x in (str(outcome.get("notes") or ""), str(recovery)) if x),
+                sim_success=None,
+                sync_table="",
+                success=outcome.get("success"),
+            )
+            self._state = "review"
+            waiting = f" ({len(self._recovered)} more after it)" if self._recovered else ""
+            self._message = (
+                f"recovered {path.name}, interrupted by a crash: {self._review.duration_s:.1f} s kept{waiting}; "
+                "label it, then keep or discard it"
+            )
+            return True
+        return False
 
     def _write_tables(self) -> None:
         """After a trial is kept or discarded: results.md and results.csv of its folder, rebuilt."""

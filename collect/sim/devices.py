@@ -105,13 +105,18 @@ class _SensorClock:
 
 
 class _SimDevice:
-    """Opening acquires the shared world (starting its physics thread); closing releases it."""
+    """Opening acquires the shared world (starting its physics thread); closing releases it.
+
+    `unplugged` is the fault-injection hook of the tests: while it is set the device fails as a disconnected
+    one does (every read and command raises `DeviceError` naming it), and clearing it plugs it back in.
+    """
 
     def __init__(self, role: Role, world: SimWorld) -> None:
         self.name = f"sim-{role}"
         self.role = role
         self.world = world
         self._open = False
+        self.unplugged = threading.Event()
 
     def open(self) -> None:
         if not self._open:
@@ -126,6 +131,11 @@ class _SimDevice:
     def _check_open(self) -> None:
         if not self._open:
             raise DeviceError(f"{self.name} is not open; open the rig before reading it")
+        self._check_plugged()
+
+    def _check_plugged(self) -> None:
+        if self.unplugged.is_set():
+            raise DeviceError(f"{self.name} disconnected (simulated unplug): check its cable and power")
 
 
 class _SimSensor(_SimDevice):
@@ -275,6 +285,7 @@ class SimArm(_SimDevice):
         )
 
     def command_pose(self, tcp_position: np.ndarray, tcp_rotation: np.ndarray) -> np.ndarray | None:
+        self._check_plugged()
         if self._free_drive:
             self.last_error = "in free drive the arm follows the operator's hand, not pose commands"
             return None
@@ -289,6 +300,7 @@ class SimArm(_SimDevice):
         return self.command_joints(joints)
 
     def command_joints(self, joints: np.ndarray) -> np.ndarray | None:
+        self._check_plugged()
         if self.world.halted:
             return None
         if self._free_drive:

@@ -1,0 +1,375 @@
+"""Faults the app's recording must survive (issue 8), on the sim rig and the real recorder, without a browser.
+
+The app killed with SIGKILL mid-episode, a camera or the arm unplugged mid-episode, and several tabs pressing
+buttons at once. Each checks what is on disk afterwards (complete MCAP files read back by the converter's
+reader), what the operator is told, and that the session goes on recording.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from collect.config import RigConfig, SimCameraConfig
+from collect.devices import DeviceError
+from collect.recorder.episode import read_sidecar
+from collect.recorder.recorder import RecorderSettings
+from collect.recorder.recover import is_complete
+from collect.session import silent_streams, wait_until_live
+from collect.sim.devices import SimArm, SimCamera
+from dataset.episode import read_episode
+from web.paths import DataRoot
+from web.record import NotAllowed, RecordSession, Setup, app_rig
+
+SETTINGS = RecorderSettings(min_free_bytes=1 << 20, planned_margin=0, reserve_bytes=1 << 20)
+SETUP = Setup(countdown_s=0, operator="ada")
+
+
+def small_rig(seed: int) -> RigConfig:
+    """The app's sim rig with small camera images, so that two shared CPU cores keep up."""
+    base = app_rig(seed=seed)
+    small = SimCameraConfig(width=160, height=120)
+    return replace(base, devices={**base.devices, "front": small, "wrist": small})
+
+
+def _wait(
+    predicate: Callable[[], bool], timeout_s: float = 10.0, *, tick: RecordSession | None = None
+) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if tick is not None:
+            tick.tick()
+        if predicate():
+            return
+        time.sleep(0.02)
+    raise AssertionError("condition not reached in time")
+
+
+@pytest.fixture
+def session(tmp_path: Path) -> Iterator[RecordSession]:
+    with RecordSession(DataRoot(tmp_path / "data"), small_rig(seed=6), settings=SETTINGS, setup=SETUP) as s:
+        wait_until_live(s.rig)
+        yield s
+
+
+def _record_and_keep(session: RecordSession, client: str, seconds: float = 1.0) -> Path:
+    """Once a device is back: a new episode records, completes and is kept."""
+    session.start(client)
+    time.sleep(seconds)
+    session.tick()
+    assert session.status().state == "recording"
+    session.stop(client)
+    review = session.status().review
+    assert review is not None and review.stop_reason == "completed", review
+    path = session.keep(client)
+    assert is_complete(path) and len(read_episode(path).streams["front"].capture_ns) >= 10
+    return path
+
+
+def _devices_back(session: RecordSession) -> None:
+    _wait(lambda: not silent_streams(session.rig, timeout_s=0.3), tick=session)
+
+
+# ---- the app killed mid-episode ---------------------------------------------------------------------------
+
+CHILD = """
+import sys, time
+from pathlib import Path
+from collect.session import wait_until_live
+from tests.test_web_faults import SETTINGS, SETUP, small_rig
+from web.paths import DataRoot
+from web.record import RecordSession
+
+with RecordSession(DataRoot(Path(sys.argv[1])), small_rig(seed=5), settings=SETTINGS, setup=SETUP) as session:
+    wait_until_live(session.rig)
+    session.claim("tab")
+    session.start("tab")
+    print("episode", session.status().episode, flush=True)
+    while True:  # the app's tick, until the test kills this process
+        session.tick()
+        assert session.status().state == "recording"
+        print("recording", session.recorder.elapsed_s(), flush=True)
+        time.sleep(0.1)
+"""
+
+
+def test_the_app_killed_mid_episode_recovers_it_on_restart_and_offers_it_for_review(tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    child = subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(CHILD), str(data)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=Path(__file__).parent.parent,
+    )
+    try:
+        assert child.stdout is not None
+        name, recorded = "", 0.0
+        for line in child.stdout:
+            word, value = line.split()
+            if word == "episode":
+                name = value
+            elif word == "recording" and (recorded := float(value)) >= 3.0:
+                break
+        else:
+            raise AssertionError(
+                f"the child stopped before recording 3 s: {child.stderr.read() if child.stderr else ''}"
+            )
+        os.kill(child.pid, signal.SIGKILL)
+        assert child.wait(timeout=10) == -signal.SIGKILL
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+    path = data / "recordings" / SETUP.recordings / name
+    sidecar = read_sidecar(path)
+    assert sidecar is not None and sidecar["status"] == "recording" and not is_complete(path)  # really cut
+    # a second interrupted episode (a copy of the first): both are offered, one after the other
+    twin = path.with_name(f"{path.stem}b.mcap")
+    shutil.copyfile(path, twin)
+    shutil.copyfile(path.with_suffix(".json"), twin.with_suffix(".json"))
+
+    with RecordSession(DataRoot(data), small_rig(seed=5), settings=SETTINGS, setup=SETUP) as session:
+        status = session.status()
+        review = status.review
+        assert status.state == "review" and review is not None and review.path == path
+        assert (
+            name in status.message and "recovered" in status.message and "keep or discard" in status.message
+        )
+        assert "1 more after it" in status.message
+        assert (
+            review.stop_reason == "interrupted" and "recovered after the recorder was killed" in review.notes
+        )
+        # all but at most the last second: the killed child had printed `recorded` seconds just before
+        assert recorded - 1.0 <= review.duration_s <= recorded + 1.0, (recorded, review.duration_s)
+        assert is_complete(path)
+        episode = read_episode(path)
+        assert episode.recovered is None  # complete as it is now: the converter needs no repair
+        assert review.counts["front"] == len(episode.streams["front"].capture_ns) >= 2 * 30
+        assert review.counts["arm"] >= 2 * 100
+        # the operator labels and keeps it like any other episode; then the session records as before
+        session.claim("a")
+        with pytest.raises(NotAllowed, match="review"):
+            session.start("a")
+        session.label("a", True, "grasped before the crash")
+        assert session.keep("a") == path
+        sidecar = read_sidecar(path)
+        assert sidecar is not None and sidecar["status"] == "recovered"
+        assert (
+            sidecar["outcome"]["success"] is True
+            and "grasped before the crash" in sidecar["outcome"]["notes"]
+        )
+        status = session.status()
+        assert status.state == "review" and status.review is not None and status.review.path == twin
+        assert f"kept {path.name}; recovered {twin.name}" in status.message
+        assert session.discard("a") == twin
+        assert session.status().state == "idle"
+        wait_until_live(session.rig)
+        second = _record_and_keep(session, "a")
+        assert sorted(path.parent.glob("*.mcap")) == sorted([path, second])
+        assert is_complete(path.parent / ".trash" / twin.name)
+
+    with RecordSession(DataRoot(data), small_rig(seed=5), settings=SETTINGS, setup=SETUP) as session:
+        assert session.status().state == "idle" and session.status().review is None  # reviewed once only
+
+
+# ---- a device unplugged mid-episode -----------------------------------------------------------------------
+
+
+def test_a_camera_unplugged_mid_episode_stops_it_says_which_and_records_again_once_back(
+    session: RecordSession,
+) -> None:
+    camera = session.rig.devices["front"]
+    assert isinstance(camera, SimCamera)
+    session.claim("a")
+    session.start("a")
+    time.sleep(0.5)
+    camera.unplugged.set()
+    _wait(lambda: session.status().state == "review", tick=session)
+    status = session.status()
+    review = status.review
+    assert review is not None and review.stop_reason == "device_error"
+    assert "no data from front" in review.notes and "sim-front disconnected" in review.notes
+    assert "DEVICE LOST" in status.message and "sim-front disconnected" in status.message
+    assert "Reconnect it" in status.message and review.path.name in status.message
+    assert not status.estopped  # a lost camera does not stop the arm: the operator still drives it
+    sidecar = read_sidecar(review.path)
+    assert sidecar is not None and sidecar["status"] == "complete"
+    assert len(read_episode(review.path).streams["front"].capture_ns) >= 5
+    first = session.keep("a")
+    with pytest.raises(NotAllowed, match=r"no data from front.*reconnect it"):
+        session.start("a")  # it would stop again at once
+    assert session.status().state == "idle"
+    camera.unplugged.clear()
+    _devices_back(session)
+    second = _record_and_keep(session, "a")
+    assert first != second and is_complete(first)
+
+
+def test_the_arm_unplugged_mid_episode_stops_the_rig_and_records_again_once_back(
+    session: RecordSession,
+) -> None:
+    arm = session.rig.devices["arm"]
+    assert isinstance(arm, SimArm)
+    session.claim("a")
+    session.start("a")
+    time.sleep(0.5)
+    arm.unplugged.set()
+    _wait(lambda: session.status().state == "review", tick=session)
+    status = session.status()
+    review = status.review
+    assert review is not None and review.stop_reason == "device_error"
+    assert status.estopped and arm.world.halted  # the rig stopped the arm itself
+    assert "sim-arm disconnected" in review.notes and "sim-arm disconnected" in status.message
+    assert "release the emergency stop" in status.message
+    assert len(read_episode(review.path).streams["arm"].capture_ns) >= 20
+    session.keep("a")
+    arm.unplugged.clear()
+    _devices_back(session)
+    with pytest.raises(NotAllowed, match="emergency stop"):
+        session.start("a")
+    session.resume("a")
+    assert not arm.world.halted
+    _record_and_keep(session, "a")
+
+
+def test_an_arm_whose_state_stream_stops_is_stopped_before_the_episode_ends(
+    session: RecordSession, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The arm still takes commands but its state no longer arrives: never steer it blind."""
+    arm = session.rig.devices["arm"]
+    assert isinstance(arm, SimArm)
+    session.claim("a")
+    session.start("a")
+    time.sleep(0.3)
+
+    def lost(timeout_s: float = 1.0) -> None:
+        time.sleep(0.05)
+        raise DeviceError("sim-arm: no state report (link lost)")
+
+    monkeypatch.setattr(arm, "read", lost)
+    _wait(lambda: session.status().state == "review", tick=session)
+    status = session.status()
+    assert status.review is not None and status.review.stop_reason == "device_error"
+    assert "no data from arm" in status.review.notes and status.estopped and arm.world.halted
+    assert "DEVICE LOST" in status.message and "release the emergency stop" in status.message
+
+
+# ---- several tabs at once -----------------------------------------------------------------------------------
+
+
+def test_several_tabs_pressing_buttons_at_once_make_one_recording_and_one_state(
+    session: RecordSession,
+) -> None:
+    folder = session.data.resolve("recordings", SETUP.recordings)
+    kept: list[Path] = []
+    discarded: list[Path] = []
+    problems: list[str] = []
+    done = threading.Event()
+
+    def tab(client: str, seed: int) -> None:
+        rng = random.Random(seed)
+        actions: list[Callable[[], object]] = [
+            lambda: session.claim(client, force=True),
+            lambda: session.start(client),
+            lambda: session.stop(client),
+            lambda: kept.append(session.keep(client)),
+            lambda: discarded.append(session.discard(client)),
+            lambda: session.label(client, rng.choice([True, False, None]), f"by {client}"),
+            lambda: session.release(client),  # the tab closed or lost its connection
+            lambda: session.resume(client),
+            lambda: session.status(),
+        ]
+        while not done.is_set():
+            try:
+                if rng.random() < 0.01:
+                    session.emergency_stop(client)
+                else:
+                    rng.choice(actions)()
+            except NotAllowed:
+                pass
+            except Exception as e:  # anything else is a bug of the session
+                problems.append(f"{client}: {e!r}")
+            time.sleep(rng.uniform(0, 0.03))
+
+    def app_tick() -> None:
+        while not done.is_set():
+            session.tick()
+            time.sleep(0.02)
+
+    def check() -> None:
+        """The invariants, from outside, all along: one state, at most one recording, on disk too."""
+        while not done.is_set():
+            with session._lock:
+                state, recording = session.status().state, session.recorder.recording
+                if (state == "recording") != recording:
+                    problems.append(
+                        f"state {state} while the recorder is {'' if recording else 'not '}recording"
+                    )
+                open_files = [
+                    p.name
+                    for p in folder.glob("*.mcap")
+                    if (read_sidecar(p) or {}).get("status") == "recording"
+                ]
+                if len(open_files) > (1 if recording else 0):
+                    problems.append(f"recording {open_files} at once (state {state})")
+            time.sleep(0.01)
+
+    threads = [threading.Thread(target=tab, args=(f"tab-{i}", i)) for i in range(4)]
+    threads += [threading.Thread(target=app_tick), threading.Thread(target=check)]
+    for t in threads:
+        t.start()
+    time.sleep(4.0)
+    done.set()
+    for t in threads:
+        t.join(timeout=10)
+    assert not any(t.is_alive() for t in threads)
+    assert not problems, problems[:5]
+
+    session.claim("last", force=True)
+    state = session.status().state
+    assert state in ("idle", "countdown", "recording", "review", "reset")
+    if state == "recording":
+        session.stop("last")
+    if session.status().state == "review":
+        kept.append(session.keep("last"))
+    session.resume("last")
+    assert session.status().state == "idle" and not session.recorder.recording
+    assert len(kept) + len(discarded) >= 3, "the tabs hardly recorded: the test proves nothing"
+    assert sorted(folder.glob("*.mcap")) == sorted(kept)  # exactly the episodes kept, none lost or doubled
+    assert sorted(p.name for p in (folder / ".trash").glob("*.mcap")) == sorted(p.name for p in discarded)
+    for path in kept:
+        sidecar = read_sidecar(path)
+        assert is_complete(path) and sidecar is not None and sidecar["status"] == "complete", path
+        with path.open(
+            "rb"
+        ) as f:  # every message readable (some last milliseconds: the converter refuses those)
+            assert sum(1 for _ in make_reader(f).iter_messages()) > 0
+
+    # a tab that disconnects mid-recording leaves the recording running; another tab stops it
+    session.release("last")
+    _devices_back(session)
+    assert session.claim("a")
+    session.start("a")
+    session.release("a")
+    time.sleep(0.3)
+    session.tick()
+    assert session.status().state == "recording" and session.status().controller is None
+    assert session.claim("b")
+    session.stop("b")
+    review = session.status().review
+    assert review is not None and review.stop_reason == "completed"
+    assert is_complete(session.keep("b"))
