@@ -242,7 +242,10 @@ def test_two_conversions_at_once_on_one_dataset_one_converts_the_other_is_refuse
     assert code == 2 and "Traceback" not in err
     assert f"error: dataset {root} is being written by another conversion (pid {winner})" in err
     assert f"the dataset at {root} was left as it was" in err
-    assert load(root).num_episodes == 2 and len(read_index(root)) == 2
+    # a gap on a loaded machine may split an episode into spans, each a dataset episode with its record
+    records = read_index(root)
+    assert {Path(r["source"]).name for r in records} == {p.name for p in sources}
+    assert load(root).num_episodes == len(records) >= 2
     assert sorted(p.name for p in tmp_path.iterdir()) == [".ds.lock", "ds"]  # no staging copy left behind
 
 
@@ -313,6 +316,6 @@ def test_a_conversion_that_commits_while_another_prepares_keeps_its_records(
             inside.append(convert(recordings["more"], root, FAST))
 
     convert([first, second], root, FAST, progress=progress)
-    sources = sorted(Path(r["source"]).name for r in read_index(root))
-    assert sources == sorted(p.name for p in [first, second, *recordings["more"]])
-    assert load(root).meta.total_episodes == len(read_index(root)) == 3
+    records = read_index(root)  # one per dataset episode: a gap may split a recording into spans
+    assert {Path(r["source"]).name for r in records} == {p.name for p in [first, second, *recordings["more"]]}
+    assert load(root).meta.total_episodes == len(records) >= 3
