@@ -118,7 +118,10 @@ class App:
     data: Path = Path("data")
     """Data root: recordings/, datasets/ and runs/ live under it (created if missing)."""
     host: str = "127.0.0.1"
-    """Interface to bind. Anything but loopback exposes the rig's controls to the network."""
+    """Interface to bind. Anything but loopback exposes the rig's controls to the network and needs a token."""
+    token: str | None = None
+    """Access token every tab must enter first (default: $VTAM_APP_TOKEN; required unless host is loopback).
+    The environment variable keeps it out of the process list."""
     rig: Path | None = None
     """A rig TOML file naming the devices (default: the built-in simulated rig)."""
     meshes: Path | None = None
@@ -129,6 +132,7 @@ class App:
     """Refuse to start a recording with less free disk than this."""
 
     def run(self) -> int:
+        import os
         import signal
         import threading
 
@@ -136,13 +140,30 @@ class App:
         from collect.devices import DeviceError
         from collect.files import FolderLockedError
         from collect.recorder.recorder import RecorderSettings
+        from web.access import is_loopback
         from web.app import App, AppOptions
         from web.record import NotAllowed, app_rig
 
         seed = self.seed if self.seed is not None else secrets.randbelow(2**31)
-        if self.host not in ("127.0.0.1", "localhost", "::1"):
+        token = self.token if self.token is not None else os.environ.get("VTAM_APP_TOKEN") or None
+        if token is not None and not token.strip():
             print(
-                f"warning: serving on {self.host}: anyone who can reach this machine can drive the rig",
+                "error: the access token is empty: give a non-empty --token or VTAM_APP_TOKEN",
+                file=sys.stderr,
+            )
+            return 2
+        if not is_loopback(self.host):
+            if token is None:
+                print(
+                    f"error: --host {self.host} serves the rig's controls to the network, so every tab must enter an "
+                    "access token first: set one with VTAM_APP_TOKEN=... (keeps it out of the process list) or "
+                    "--token TOKEN; make one with: python -c 'import secrets; print(secrets.token_urlsafe(16))'",
+                    file=sys.stderr,
+                )
+                return 2
+            print(
+                f"warning: serving on {self.host}: the rig's controls are served to the network; every tab must "
+                "enter the access token first",
                 file=sys.stderr,
             )
         try:
@@ -156,6 +177,7 @@ class App:
                 rig=rig,
                 meshes=self.meshes,
                 settings=RecorderSettings(min_free_bytes=int(self.min_free_gb * 2**30)),
+                token=token,
             )
             with App(options) as app:
                 print(

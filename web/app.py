@@ -5,10 +5,13 @@
 
 Safety of the server (Viser has no authentication and no Origin check): it binds to 127.0.0.1 unless told
 otherwise, the public share tunnel is switched off, and every callback checks the session's state itself.
+web/access.py refuses websockets from other origins and, with a token (required beyond loopback), shows a new
+tab only a token form until the right token is entered: no view, no scene, no control before that.
 """
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import threading
 import time
@@ -22,6 +25,7 @@ from collect.config import RigConfig
 from collect.devices import ArmState, GripperState
 from collect.recorder.recorder import RecorderSettings
 from collect.session import wait_until_live
+from web.access import Access, is_loopback
 from web.curate import Curation
 from web.evaluate import Evaluation
 from web.live import LiveFeed
@@ -46,6 +50,11 @@ class AppOptions:
     meshes: Path | None = None  # a folder of UFACTORY's xArm6 meshes to draw the arm with
     settings: RecorderSettings | None = None
     setup: Setup = field(default_factory=Setup)
+    token: str | None = None  # every tab must enter it first; required when `host` is not loopback
+
+    def __post_init__(self) -> None:
+        if not is_loopback(self.host) and self.token is None:
+            raise ValueError(f"serving on {self.host} needs an access token: set AppOptions.token")
 
 
 @dataclass(frozen=True)
@@ -68,6 +77,7 @@ class App:
         self._stop = threading.Event()
         self._last_drag = 0.0
         self.started_s = 0.0
+        self.access = Access(options.token, loopback=is_loopback(options.host))
 
     # ---- lifecycle ----------------------------------------------------------------------------------------
     def __enter__(self) -> App:
@@ -83,10 +93,11 @@ class App:
             self.jobs = TrainJobs(self.data)
             self.evaluation = Evaluation(self.session, self.jobs)
             self._stack.callback(self.evaluation.close)  # before the rig closes: the policy's server ends
-            self.server = viser.ViserServer(
-                host=self.options.host, port=self.options.port, label="vtam-studio", verbose=False
-            )
-            self._stack.callback(self.server.stop)
+            with self.access.guarding():  # raises, after the server started, when the checks are not in place
+                self.server = viser.ViserServer(
+                    host=self.options.host, port=self.options.port, label="vtam-studio", verbose=False
+                )
+                self._stack.callback(self.server.stop)
             _disable_share_tunnel(self.server)
             self.server.gui.configure_theme(
                 control_width="large",
@@ -121,6 +132,36 @@ class App:
 
     # ---- tabs ------------------------------------------------------------------------------------------------
     def _connect(self, client: viser.ClientHandle) -> None:
+        if self.access.is_open(client.client_id):
+            self._build_page(client)
+        else:
+            self._ask_token(client)
+
+    def _ask_token(self, client: viser.ClientHandle) -> None:
+        """The only thing an unauthenticated tab gets: the token field and its button (web/access.py lets
+        nothing else it sends through).
+
+        Viser hands a client's GUI input only to that client's own handles (`client.gui` registers on the
+        client's connection), so one tab cannot press another's buttons; what any client can reach is the
+        server-scoped scene, i.e. the gizmo, hence the check in `_dragged`."""
+        intro = client.gui.add_markdown("**vtam-studio**: enter the access token the app was started with.")
+        token = client.gui.add_text("Access token", initial_value="")
+        enter = client.gui.add_button("Enter")
+        self.access.admit_inputs(client.client_id, {token._impl.uuid, enter._impl.uuid})
+
+        @enter.on_click
+        async def _(_: viser.GuiEvent) -> None:
+            outcome = await self.access.try_token(client.client_id, token.value)
+            if outcome == "wrong":
+                client.add_notification(
+                    "Wrong access token", "Try again.", color="red", auto_close_seconds=4.0
+                )
+            elif outcome == "opened":
+                for handle in (intro, token, enter):
+                    handle.remove()
+                await asyncio.get_running_loop().run_in_executor(None, self._build_page, client)
+
+    def _build_page(self, client: viser.ClientHandle) -> None:
         panel = client.gui.add_panel()
         live = panel.add_tab("Live", viser.Icon.VIDEO)
         panel.dock_left()
@@ -157,6 +198,8 @@ class App:
         return scene
 
     def _dragged(self, position: np.ndarray, rotation: np.ndarray, client_id: int | None) -> None:
+        if not self.access.is_open(client_id):
+            return  # web/access.py drops such drags already; this keeps the rule where the target is set
         self._last_drag = time.monotonic()
         try:
             self.session.set_target(f"tab-{client_id}", position, rotation)
