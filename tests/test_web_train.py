@@ -51,12 +51,13 @@ def test_preset_names_are_the_trainers() -> None:
 
 
 def test_importing_web_train_leaves_the_ml_stack_out() -> None:
+    # of the trainer's package only the torch-free checkpoint layout (train/checkpoints.py) comes in
     code = (
         "import sys, web.train\n"
-        "print(','.join(m for m in ('torch', 'lerobot', 'train', 'train.config') if m in sys.modules))"
+        "print(','.join(sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'lerobot', 'train'))))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == ""
+    assert out.stdout.strip() == "train,train.checkpoints"
 
 
 @pytest.mark.timeout(600)  # two real trainer processes: about 30 s on an idle 2-core machine

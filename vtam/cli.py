@@ -179,13 +179,14 @@ class App:
                 settings=RecorderSettings(min_free_bytes=int(self.min_free_gb * 2**30)),
                 token=token,
             )
+            # before the URL is printed: whoever read it may stop the app at once (SIGTERM ends it as Ctrl-C)
+            stop = threading.Event()
+            signal.signal(signal.SIGTERM, lambda *_: stop.set())
             with App(options) as app:
                 print(
                     f"vtam-studio is running at {app.url}  (data: {app.data.root}; Ctrl-C to quit)",
                     flush=True,
                 )
-                stop = threading.Event()
-                signal.signal(signal.SIGTERM, lambda *_: stop.set())
                 try:
                     while not stop.wait(0.5):
                         pass
