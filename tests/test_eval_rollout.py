@@ -60,9 +60,9 @@ def _arm() -> ArmState:
     return ArmState(Stamp(0, 0, 0), HOME_JOINTS.copy(), np.zeros(6), pose[:3, 3], pose[:3, :3])
 
 
-def _drive(pilot: Pilot, ticks: int, *, wait: bool = True) -> list[TeleopCommand | None]:
+def _drive(pilot: Pilot, ticks: int, *, wait: bool = True) -> list[TeleopCommand]:
     """Control ticks as the rig runs them; with `wait`, each tick lets a pending chunk finish first."""
-    out: list[TeleopCommand | None] = []
+    out: list[TeleopCommand] = []
     for _ in range(ticks):
         if wait and pilot._pending is not None:
             concurrent.futures.wait([pilot._pending], timeout=5)
@@ -70,9 +70,15 @@ def _drive(pilot: Pilot, ticks: int, *, wait: bool = True) -> list[TeleopCommand
     return out
 
 
-def _joint1(command: TeleopCommand | None) -> float:
-    assert command is not None and command.joints is not None
+def _joint1(command: TeleopCommand) -> float:
+    assert command.joints is not None and "hold" not in command.meta
     return float(command.joints[0])
+
+
+def _holds(commands: list[TeleopCommand], why: str = "waiting") -> bool:
+    """Every command holds the arm (for `why`), at one target."""
+    first = np.asarray(commands[0].joints)
+    return all(c.meta.get("hold") == why and np.array_equal(np.asarray(c.joints), first) for c in commands)
 
 
 def _frames() -> tuple[list[int], FrameSource]:
@@ -90,11 +96,12 @@ def test_the_pilot_executes_each_chunk_from_the_tick_its_observation_was_taken()
     _, frames = _frames()
     pilot = Pilot(policy, SPEC, frames, task="pick", replan_s=4 / 30)  # a new chunk every 4 ticks
     commands = _drive(pilot, 12)
-    assert commands[0] is None  # tick 1 asks; the arm holds until the chunk is there
+    assert _holds(commands[:1])  # tick 1 asks; the arm holds where it is until the chunk is there
+    np.testing.assert_allclose(commands[0].joints, HOME_JOINTS)  # type: ignore[arg-type]
     first = commands[1]
     assert first is not None and first.joints is not None and first.source == "policy"
     # tick 1 asks and (waiting) gets chunk 0 at tick 2: its step 1 is due then, then steps 2, 3, 4 ...
-    joint1 = [_joint1(c) for c in commands[1:] if c is not None]
+    joint1 = [_joint1(c) for c in commands[1:]]
     assert joint1[:4] == pytest.approx([0.01, 0.02, 0.03, 0.04])
     assert joint1[4] == pytest.approx(1.01)  # chunk 1 was asked at tick 5 and answers from step 1 at tick 6
     assert first.gripper == pytest.approx(425.0)  # the gripper column is the opening / 850
@@ -117,7 +124,7 @@ def test_a_slow_policy_starts_its_chunk_late_and_the_arm_holds_meanwhile() -> No
     _, frames = _frames()
     pilot = Pilot(policy, SPEC, frames, task="pick", replan_s=1.0)
     held = _drive(pilot, 5, wait=False)
-    assert held == [None] * 5 and pilot.stats.held_ticks == 5  # nothing to execute: the arm holds
+    assert _holds(held) and pilot.stats.held_ticks == 5  # nothing to execute: the arm holds
     policy.gate.set()
     assert pilot._pending is not None
     pilot._pending.result(timeout=5)
@@ -126,7 +133,8 @@ def test_a_slow_policy_starts_its_chunk_late_and_the_arm_holds_meanwhile() -> No
     assert command.joints[0] == pytest.approx(0.05)  # asked at tick 1, arrived for tick 6: step 5
     policy.gate.clear()  # the next chunk (asked early, as this one runs low) does not come in time
     rest = _drive(pilot, 6, wait=False)
-    assert all(c is not None for c in rest[:4]) and rest[4:] == [None, None]  # 10 actions, then it holds
+    assert [_joint1(c) for c in rest[:4]] == pytest.approx([0.06, 0.07, 0.08, 0.09])
+    assert _holds(rest[4:]) and rest[4].joints[0] == pytest.approx(0.09)  # type: ignore[index]  # the last target
 
 
 def test_a_policy_slower_than_its_chunk_makes_the_arm_hold_still_while_it_thinks() -> None:
@@ -134,16 +142,16 @@ def test_a_policy_slower_than_its_chunk_makes_the_arm_hold_still_while_it_thinks
     policy.gate.clear()
     _, frames = _frames()
     pilot = Pilot(policy, SPEC, frames, task="pick", replan_s=1.0)
-    assert _drive(pilot, 12, wait=False) == [None] * 12
+    assert _holds(_drive(pilot, 12, wait=False))
     policy.gate.set()
     concurrent.futures.wait([pilot._pending], timeout=5)  # type: ignore[list-item]
     # the chunk arrives 12 ticks after its observation, later than its 10 actions last: it is dropped, and
     # from now on each observation is taken with the arm still and its chunk runs from the first action
-    assert pilot.next_command(_arm(), None, 0) is None and pilot.stats.blocking
+    assert _holds([pilot.next_command(_arm(), None, 0)]) and pilot.stats.blocking
     commands = _drive(pilot, 12)
-    joint1 = [_joint1(c) for c in commands if c is not None]
+    joint1 = [_joint1(c) for c in commands if "hold" not in c.meta]
     assert joint1[:10] == pytest.approx(1.0 + np.arange(10) / 100)
-    assert commands[10] is None  # all 10 done: the arm holds while the next chunk is computed
+    assert _holds(commands[10:11])  # all 10 done: the arm holds while the next chunk is computed
     assert "blocking" in pilot.stats.summary()
 
 
@@ -153,10 +161,11 @@ def test_pause_drops_the_chunk_and_resume_asks_afresh() -> None:
     pilot = Pilot(policy, SPEC, frames, task="pick", replan_s=1.0)
     _drive(pilot, 3)
     pilot.pause()
-    assert _drive(pilot, 3) == [None] * 3
+    paused = _drive(pilot, 3)
+    assert _holds(paused, "paused") and paused[0].joints[0] == pytest.approx(0.02)  # type: ignore[index]
     pilot.resume()
     commands = _drive(pilot, 3)
-    assert commands[0] is None  # asks afresh ...
+    assert _holds(commands[:1])  # asks afresh ...
     assert _joint1(commands[1]) == pytest.approx(1.01)
     assert len(policy.observations) == 2
 
@@ -285,7 +294,8 @@ class Operator(TrialControl):
 
     def _seen(self, stream: str, sample: object) -> None:
         if isinstance(sample, TeleopCommand) and self.t0:
-            self.sources.append((time.monotonic() - self.t0, sample.source))
+            source = sample.source + (f" {sample.meta['hold']}" if "hold" in sample.meta else "")
+            self.sources.append((time.monotonic() - self.t0, source))
 
     def poll(self) -> None:
         now = time.monotonic()
@@ -310,9 +320,9 @@ def test_the_operator_pauses_resumes_and_takes_over_mid_trial(tmp_path: Path) ->
     def sources(start: float, end: float) -> set[str]:
         return {source for t, source in operator.sources if start <= t < end}
 
-    assert sources(0.2, 0.55) == {"policy"}
-    assert sources(0.7, 1.15) == set()  # paused: the arm holds its last target, nothing is commanded
-    assert sources(1.4, 1.75) == {"policy"}  # resumed with a fresh chunk
+    assert "policy" in sources(0.2, 0.55) <= {"policy", "policy waiting"}
+    assert sources(0.7, 1.15) == {"policy paused"}  # the arm holds its last target
+    assert "policy" in sources(1.4, 1.75) <= {"policy", "policy waiting"}  # resumed with a fresh chunk
     assert sources(1.9, 2.5) == {"web"}  # the app's target input holds the arm where the policy left it
     assert "the operator took over" in trial.episode.outcome.notes
     assert trial.episode.outcome.stop_reason == "completed"

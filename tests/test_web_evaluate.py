@@ -201,13 +201,14 @@ def test_pause_holds_the_arm_and_take_over_hands_it_to_the_target_input(
         session.tick()
         status = session.status()
         assert status.trial is not None and status.trial.paused and status.state == "recording"
-        assert len(sent) == count  # nothing is sent while paused: the arm holds
+        paused = sent[count:]  # the pilot sends its last target again every tick: the arm holds
+        assert paused and all(c.meta.get("hold") == "paused" for c in paused)
+        assert all(np.allclose(c.joints, paused[0].joints) for c in paused)  # type: ignore[arg-type]
         np.testing.assert_allclose(_joints(session), held, atol=1e-3)
         assert clock is not None and status.trial.driving_s == pytest.approx(clock.driving_s, abs=0.05)
 
         evaluation.resume("a")
-        _wait(lambda: len(sent) > count + 5, 10, tick=session)
-        assert sent[-1].source == "policy"
+        _wait(lambda: sent[-1].source == "policy" and "hold" not in sent[-1].meta, 10, tick=session)
 
         evaluation.take_over("a")
         assert session.rig.driver is None

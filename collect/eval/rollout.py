@@ -5,7 +5,8 @@ newest frame of each view the policy looks at and, about once per `replan_s`, ha
 thread that asks the policy for a chunk (54 absolute joint targets + gripper, 1.8 s at 30 Hz). The control loop
 never waits for the policy: it executes the chunk's action for the current tick, counting from the tick the
 observation was taken (so a chunk that took 300 ms to compute starts 9 actions in), asks early enough that the
-next chunk arrives before this one runs out, and when it runs out anyway the arm holds its last target. A
+next chunk arrives before this one runs out, and when it runs out anyway the arm holds its last target (sent
+again every tick, marked `hold`, so the recorded actions stay at 30 Hz). A
 policy slower than its own chunk (the tiny preset on a busy CPU) cannot stream: the pilot then switches to
 blocking, holding the arm still while the policy looks and running each chunk from its first action. Each
 action goes to `Arm.command_joints`, which clips to the joint limits, the per-command step and the workspace
@@ -52,7 +53,7 @@ class PilotStats:
     latency_s: list[float]  # per chunk: observation taken -> chunk ready (policy time, queueing included)
     policy_s: list[float]  # per chunk: what the policy itself reported
     ticks: int  # control ticks that sent an action
-    held_ticks: int  # ticks with no action to send (waiting for the first chunk, or the chunk ran out)
+    held_ticks: int  # ticks that held the last target (waiting for the first chunk, or the chunk ran out)
     tick_interval_s: list[float]  # between consecutive control ticks
     blocking: bool = False  # the policy was too slow to stream: the arm held still during each inference
 
@@ -115,6 +116,7 @@ class Pilot:
         self._pending_tick = 0
         self._generation = 0  # a chunk asked for before a reset or pause is dropped when it arrives
         self._paused = False
+        self._held: tuple[np.ndarray, float] | None = None  # the last target sent: joints, gripper opening
         self._last_tick_s: float | None = None
         self.stats = PilotStats(0, [], [], 0, 0, [])
         self.error: str | None = None
@@ -153,7 +155,7 @@ class Pilot:
     def open(self) -> None:
         pass
 
-    def next_command(self, arm: ArmState, gripper: GripperState | None, now_ns: int) -> TeleopCommand | None:
+    def next_command(self, arm: ArmState, gripper: GripperState | None, now_ns: int) -> TeleopCommand:
         now_s = time.perf_counter()
         with self._lock:
             if self._last_tick_s is not None:
@@ -163,7 +165,7 @@ class Pilot:
             self._remember_frames()
             self._collect_chunk()
             if self._paused:
-                return None
+                return self._holding(arm, gripper, now_ns, "paused")
             if self._pending is None and self._due():
                 self._ask(arm, gripper)
                 if self.stats.blocking:
@@ -171,19 +173,34 @@ class Pilot:
             chunk, step = self._chunk, self._tick - self._chunk_tick
             if chunk is None or step >= len(chunk.action):
                 self.stats.held_ticks += 1
-                return None  # the arm keeps its last target until a chunk arrives
+                return self._holding(arm, gripper, now_ns, "waiting")  # until a chunk arrives
             self.stats.ticks += 1
-        action = chunk.action[step]
-        joints = np.asarray(action[:6], dtype=float)
+            action = chunk.action[step]
+            self._held = (
+                np.asarray(action[:6], dtype=float),
+                float(np.clip(action[6], 0.0, 1.0)) * GRIPPER_OPEN,
+            )
+            return self._command(*self._held, now_ns, {"chunk": str(self.stats.chunks), "step": str(step)})
+
+    def _holding(self, arm: ArmState, gripper: GripperState | None, now_ns: int, why: str) -> TeleopCommand:
+        """The arm keeps the last target it was sent (before any, where it is): a command every tick all the
+        same, so the recorded action stream stays at the control rate and says what the arm was told."""
+        if self._held is None:
+            self._held = (arm.joints.copy(), gripper.target if gripper is not None else GRIPPER_OPEN)
+        return self._command(*self._held, now_ns, {"hold": why})
+
+    def _command(
+        self, joints: np.ndarray, opening: float, now_ns: int, meta: dict[str, str]
+    ) -> TeleopCommand:
         pose = tcp_pose(joints)
         return TeleopCommand(
             stamp=Stamp(capture_ns=now_ns, receive_ns=now_ns, seq=self._tick),
             tcp_position=pose[:3, 3].copy(),
             tcp_rotation=pose[:3, :3].copy(),
-            gripper=float(np.clip(action[6], 0.0, 1.0)) * GRIPPER_OPEN,
-            joints=joints,
+            gripper=opening,
+            joints=joints.copy(),
             source="policy",
-            meta={"chunk": str(self.stats.chunks), "step": str(step)},
+            meta=meta,
         )
 
     # ---- inside the control tick (lock held) -------------------------------------------------------------------
