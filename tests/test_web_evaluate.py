@@ -9,7 +9,7 @@ import json
 import re
 import socket
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -26,6 +26,7 @@ from collect.recorder.recorder import RecorderSettings
 from collect.session import wait_until_live
 from collect.sim.world import SimWorld
 from tests.policies import Still
+from tests.waiting import wait_for
 from train.policy import Chunk, Observation, PolicyServer, PolicySpec
 from web.evaluate import Evaluation
 from web.paths import DataRoot
@@ -51,22 +52,9 @@ class Oracle:
         return self.oracle.predict(observation)
 
 
-def _wait(
-    predicate: Callable[[], object], timeout_s: float = 10.0, *, tick: RecordSession | None = None
-) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if tick is not None:
-            tick.tick()
-        if predicate():
-            return
-        time.sleep(0.05)
-    raise AssertionError("condition not reached in time")
-
-
 @pytest.fixture
 def session(tmp_path: Path) -> Iterator[RecordSession]:
-    # small cameras: the observations cross the websocket (compressed) in well under a chunk's 1.8 s even on
+    # small cameras: the observations cross the websocket in well under a chunk's 1.8 s even on
     # a loaded 2-core machine, so the policy's actions are executed rather than arriving too late
     base = app_rig(seed=3)
     small = SimCameraConfig(width=160, height=120)
@@ -96,7 +84,7 @@ def serve(policy: Any) -> Iterator[PolicyServer]:
 
 def _load(ev: Evaluation, server: PolicyServer) -> None:
     ev.load("a", url=f"ws://127.0.0.1:{server.port}")
-    _wait(lambda: ev.status().policy != "loading")
+    wait_for(lambda: ev.status().policy != "loading")
     status = ev.status()
     assert status.policy == "loaded", status.text
 
@@ -136,7 +124,7 @@ def test_a_trial_records_to_its_time_limit_and_scores_when_kept(
         sent = _commands(session)
         trial = evaluation.start_trial("a")
         assert trial.seed == EVAL_SEED and session.status().state == "recording"
-        _wait(lambda: session.status().state == "review", 10, tick=session)
+        wait_for(lambda: session.status().state == "review", 10, tick=session)
         status = session.status()
         review = status.review
         assert review is not None and status.trial is not None
@@ -174,7 +162,7 @@ def test_a_trial_records_to_its_time_limit_and_scores_when_kept(
         assert "[eval] stopped by the operator" in review.notes
         session.discard("a")  # a discarded trial is redone on its scene
         assert evaluation.start_trial("a").seed == EVAL_SEED + 1
-        _wait(lambda: session.status().state == "review", 10, tick=session)
+        wait_for(lambda: session.status().state == "review", 10, tick=session)
         session.keep("a")
         with pytest.raises(NotAllowed, match="all 2 trials of fake/step_000001 \\(still\\)"):
             evaluation.start_trial("a")
@@ -189,7 +177,7 @@ def test_pause_holds_the_arm_and_take_over_hands_it_to_the_target_input(
         evaluation.configure("a", seconds=60)
         sent = _commands(session)
         evaluation.start_trial("a")
-        _wait(lambda: sum(c.source == "policy" for c in sent) > 10, 10, tick=session)
+        wait_for(lambda: sum(c.source == "policy" for c in sent) > 10, 10, tick=session)
         moving = _joints(session)
         time.sleep(0.3)
         assert abs(_joints(session)[0] - moving[0]) > 0.005  # the policy turns the base
@@ -208,7 +196,7 @@ def test_pause_holds_the_arm_and_take_over_hands_it_to_the_target_input(
         assert clock is not None and status.trial.driving_s == pytest.approx(clock.driving_s, abs=0.05)
 
         evaluation.resume("a")
-        _wait(lambda: sent[-1].source == "policy" and "hold" not in sent[-1].meta, 10, tick=session)
+        wait_for(lambda: sent[-1].source == "policy" and "hold" not in sent[-1].meta, 10, tick=session)
 
         evaluation.take_over("a")
         assert session.rig.driver is None
@@ -224,7 +212,7 @@ def test_pause_holds_the_arm_and_take_over_hands_it_to_the_target_input(
             s = session.rig.latest("arm")
             return isinstance(s, ArmState) and float(np.linalg.norm(s.tcp_position - goal)) < 0.005
 
-        _wait(arrived, 10, tick=session)
+        wait_for(arrived, 10, tick=session)
         assert sent[start:] and all(c.source == "web" for c in sent[start:])
         status = session.status()
         assert status.state == "recording" and status.trial is not None and status.trial.taken_over
@@ -239,7 +227,7 @@ def test_the_emergency_stop_ends_a_trial_from_any_tab(session: RecordSession, ev
     with serve(Still(checkpoint=CHECKPOINT, drift=0.002)) as server:
         _load(evaluation, server)
         evaluation.start_trial("a")
-        _wait(lambda: session.rig.driver is not None)
+        wait_for(lambda: session.rig.driver is not None)
         session.emergency_stop("b")  # a watching tab
         status = session.status()
         assert status.estopped and status.state == "review" and session.rig.driver is None
@@ -263,10 +251,10 @@ def test_a_policy_server_that_dies_mid_trial_stops_the_trial_and_the_arm(
         _load(evaluation, server)
         evaluation.configure("a", seconds=60)
         evaluation.start_trial("a")
-        _wait(lambda: (t := session.status().trial) is not None and t.figures.startswith("1 chunks"), 10)
+        wait_for(lambda: (t := session.status().trial) is not None and t.figures.startswith("1 chunks"), 10)
     finally:
         server.stop()
-    _wait(lambda: session.status().state == "review", 10, tick=session)
+    wait_for(lambda: session.status().state == "review", 10, tick=session)
     status = session.status()
     review, trial = status.review, status.trial
     assert review is not None and trial is not None
@@ -301,7 +289,7 @@ def test_bad_policies_are_refused_with_what_to_do(
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     evaluation.load("a", url=f"ws://127.0.0.1:{port}")
-    _wait(lambda: evaluation.status().policy != "loading")
+    wait_for(lambda: evaluation.status().policy != "loading")
     assert "cannot reach the policy server" in evaluation.status().text
 
     server = PolicyServer(
@@ -309,18 +297,18 @@ def test_bad_policies_are_refused_with_what_to_do(
     ).start()  # a server that wants its token
     try:
         evaluation.load("a", url=f"ws://127.0.0.1:{server.port}")
-        _wait(lambda: evaluation.status().policy != "loading")
+        wait_for(lambda: evaluation.status().policy != "loading")
         assert "refused this client: it needs an access token" in evaluation.status().text
         assert "'Server token' field" in evaluation.status().text
         evaluation.load("a", url=f"ws://127.0.0.1:{server.port}", token="s3cret")
-        _wait(lambda: evaluation.status().policy != "loading")
+        wait_for(lambda: evaluation.status().policy != "loading")
         assert evaluation.status().policy == "loaded"
     finally:
         server.stop()
 
     evaluation.load("a", checkpoint="broken/step_000002")  # a real `vtam serve-policy` that fails
     assert evaluation.status().policy == "loading"
-    _wait(lambda: evaluation.status().policy != "loading", 120)
+    wait_for(lambda: evaluation.status().policy != "loading", 120)
     status = evaluation.status()
     assert status.policy == "failed"
     assert status.text.startswith("cannot load the policy: `vtam serve-policy` exited (code 1)"), status.text
@@ -368,7 +356,7 @@ def test_the_oracle_succeeds_and_the_trial_stops_itself(
         _load(evaluation, server)
         evaluation.configure("a", seconds=60)
         evaluation.start_trial("a")
-        _wait(lambda: session.status().state == "review", 60, tick=session)
+        wait_for(lambda: session.status().state == "review", 60, tick=session)
     status = session.status()
     review, trial = status.review, status.trial
     assert review is not None and trial is not None

@@ -31,6 +31,7 @@ from collect.recorder.recover import is_complete
 from collect.session import silent_streams, wait_until_live
 from collect.sim.devices import SimArm, SimCamera
 from dataset.episode import read_episode
+from tests.waiting import wait_for
 from web.paths import DataRoot
 from web.record import NotAllowed, RecordSession, Setup, app_rig
 
@@ -43,19 +44,6 @@ def small_rig(seed: int) -> RigConfig:
     base = app_rig(seed=seed)
     small = SimCameraConfig(width=160, height=120)
     return replace(base, devices={**base.devices, "front": small, "wrist": small})
-
-
-def _wait(
-    predicate: Callable[[], bool], timeout_s: float = 10.0, *, tick: RecordSession | None = None
-) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if tick is not None:
-            tick.tick()
-        if predicate():
-            return
-        time.sleep(0.02)
-    raise AssertionError("condition not reached in time")
 
 
 @pytest.fixture
@@ -80,7 +68,7 @@ def _record_and_keep(session: RecordSession, client: str, seconds: float = 1.0) 
 
 
 def _devices_back(session: RecordSession) -> None:
-    _wait(lambda: not silent_streams(session.rig, timeout_s=0.3), tick=session)
+    wait_for(lambda: not silent_streams(session.rig, timeout_s=0.3), tick=session)
 
 
 # ---- the app killed mid-episode ---------------------------------------------------------------------------
@@ -198,7 +186,7 @@ def test_a_camera_unplugged_mid_episode_stops_it_says_which_and_records_again_on
     session.start("a")
     time.sleep(0.5)
     camera.unplugged.set()
-    _wait(lambda: session.status().state == "review", tick=session)
+    wait_for(lambda: session.status().state == "review", tick=session)
     status = session.status()
     review = status.review
     assert review is not None and review.stop_reason == "device_error"
@@ -228,7 +216,7 @@ def test_the_arm_unplugged_mid_episode_stops_the_rig_and_records_again_once_back
     session.start("a")
     time.sleep(0.5)
     arm.unplugged.set()
-    _wait(lambda: session.status().state == "review", tick=session)
+    wait_for(lambda: session.status().state == "review", tick=session)
     status = session.status()
     review = status.review
     assert review is not None and review.stop_reason == "device_error"
@@ -261,7 +249,7 @@ def test_an_arm_whose_state_stream_stops_is_stopped_before_the_episode_ends(
         raise DeviceError("sim-arm: no state report (link lost)")
 
     monkeypatch.setattr(arm, "read", lost)
-    _wait(lambda: session.status().state == "review", tick=session)
+    wait_for(lambda: session.status().state == "review", tick=session)
     status = session.status()
     assert status.review is not None and status.review.stop_reason == "device_error"
     assert "no data from arm" in status.review.notes and status.estopped and arm.world.halted
