@@ -485,9 +485,7 @@ def convert(
             try:
                 prepared = future.result()
             except _Dropped as e:
-                report.episodes.append(EpisodeOutcome(source, "dropped", str(e)))
-                if progress is not None:
-                    progress(source.name, n, len(futures))
+                _settle(report, EpisodeOutcome(source, "dropped", str(e)), progress, n, len(futures))
                 continue
             except ValueError as e:  # EpisodeError, or bad data the reader let through
                 error = _refuse(report, futures, source, e)
@@ -498,9 +496,13 @@ def convert(
                 e.add_note(f"while preparing {source}")
                 raise
             if prepared.sha256 in known:
-                report.episodes.append(EpisodeOutcome(source, "skipped", "already in the dataset"))
-                if progress is not None:
-                    progress(source.name, n, len(futures))
+                _settle(
+                    report,
+                    EpisodeOutcome(source, "skipped", "already in the dataset"),
+                    progress,
+                    n,
+                    len(futures),
+                )
                 continue
             timings["read_align"] += prepared.force_info["read_align_seconds"]
             timings["virtual_force"] += prepared.force_info["seconds"]
@@ -525,9 +527,8 @@ def convert(
                     records = read_index(root)
                     known = {r["sha256"] for r in records}
                     if prepared.sha256 in known:
-                        report.episodes.append(EpisodeOutcome(source, "skipped", "already in the dataset"))
-                        if progress is not None:
-                            progress(source.name, n, len(futures))
+                        skipped = EpisodeOutcome(source, "skipped", "already in the dataset")
+                        _settle(report, skipped, progress, n, len(futures))
                         continue
                 for span in prepared.spans:
                     index = writer.add_episode(frames_of(prepared, span, timings), task=prepared.task)
@@ -544,9 +545,7 @@ def convert(
                 raise
             timings["write"] += time.perf_counter() - t_write
             known.add(prepared.sha256)
-            report.episodes.append(outcome)
-            if progress is not None:
-                progress(source.name, n, len(futures))
+            _settle(report, outcome, progress, n, len(futures))
         if writer is not None:
             assert writer.staging is not None
             write_index(writer.staging, records)
@@ -554,6 +553,19 @@ def convert(
     report.seconds = time.perf_counter() - t0
     report.timings = timings
     return report
+
+
+def _settle(
+    report: ConvertReport,
+    outcome: EpisodeOutcome,
+    progress: Callable[[str, int, int], None] | None,
+    done: int,
+    total: int,
+) -> None:
+    """Record what became of one source and tell `progress`."""
+    report.episodes.append(outcome)
+    if progress is not None:
+        progress(outcome.source.name, done, total)
 
 
 def _refuse(
