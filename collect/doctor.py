@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import contextlib
 import ctypes.util
+import fnmatch
 import grp
 import os
+import re
 import shutil
 import threading
 import time
@@ -22,7 +24,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from collect.config import RigConfig
-from collect.devices import Device, DeviceError, StreamInfo
+from collect.devices import Device, DeviceError, Noted, StreamInfo
 from collect.drivers import Found
 
 Status = Literal["ok", "warn", "fail", "info"]
@@ -72,7 +74,8 @@ class Report:
             lines.append(f"  {marks[c.status]} {c.text}")
             if c.fix and c.status in ("warn", "fail"):
                 lines.append(f"       fix: {c.fix}")
-        fixes = [c for c in self.checks if c.status in ("warn", "fail") and c.fix]
+        # every warning and failure is something to fix: those without a `fix` say what to do in their text
+        fixes = [c for c in self.checks if c.status in ("warn", "fail")]
         lines.append("")
         if fixes:
             lines.append(f"{len(fixes)} thing(s) to fix, listed above.")
@@ -105,21 +108,48 @@ LIBRARIES = (
     ("udev", "libudev", "pyrealsense2 (RealSense cameras)", "apt-get install libudev1"),
     ("hidapi-hidraw", "hidapi (hidraw)", "pyspacemouse (SpaceMouse)", "apt-get install libhidapi-hidraw0"),
 )
-# (what, how to recognise a rule for it, fix)
-UDEV_RULES = (
-    (
-        "RealSense cameras",
-        ("8086",),
-        "install librealsense's 99-realsense-libusb.rules into /etc/udev/rules.d, then "
-        "`udevadm control --reload && udevadm trigger` and replug the cameras",
+
+
+@dataclass(frozen=True)
+class UdevTarget:
+    """A device node a rule must give this user, described by what udev matches it on."""
+
+    what: str
+    ids: tuple[
+        tuple[str, str], ...
+    ]  # (idVendor, idProduct) it may have: one rule covering any of them is enough
+    subsystem: str  # the node's SUBSYSTEM ("usb": libusb's /dev/bus/usb node; "hidraw": hidapi's node)
+    kernel: str  # a KERNEL name of such a node
+    fix: str
+
+
+UDEV_TARGETS = (
+    UdevTarget(
+        "RealSense D455 (8086:0b5c)",
+        (("8086", "0b5c"),),
+        "usb",
+        "1-1",
+        "install librealsense's current 99-realsense-libusb.rules (it lists the D455, 0b5c) into "
+        "/etc/udev/rules.d, then `udevadm control --reload && udevadm trigger` and replug the cameras",
     ),
-    (
+    UdevTarget(
         "SpaceMouse (hidraw)",
-        ("256f", "046d"),
+        # the models pyspacemouse 2.1.0 supports (its devices.toml): 3Dconnexion's vendor id, and Logitech's
+        # for the older ones (SpaceNavigator, SpaceExplorer, SpacePilot, SpaceMouse Pro)
+        tuple(("256f", p) for p in ("c633", "c641", "c635", "c632", "c638", "c62e", "c63a", "c652"))
+        + tuple(("046d", p) for p in ("c627", "c626", "c62b", "c625", "c629")),
+        "hidraw",
+        "hidraw0",
         'add /etc/udev/rules.d/99-spacemouse.rules with KERNEL=="hidraw*", ATTRS{idVendor}=="256f", '
-        'MODE="0666" (and the same for 046d), then reload udev and replug',
+        'MODE="0660", GROUP="plugdev" (and the same for 046d), then reload udev and replug',
     ),
 )
+# what a rule may match on and still apply to the target's node; any other match key (ENV{ID_SECURITY_TOKEN},
+# DRIVER, ...) makes the rule conditional on something this check cannot see, so it is not counted
+_MATCH_KEYS = {"ACTION", "SUBSYSTEM", "SUBSYSTEMS", "KERNEL", "KERNELS", "DEVTYPE", "ENV{DEVTYPE}"}
+_VENDOR_KEYS = {"ATTRS{idVendor}", "ATTR{idVendor}", "ENV{ID_VENDOR_ID}"}
+_PRODUCT_KEYS = {"ATTRS{idProduct}", "ATTR{idProduct}", "ENV{ID_MODEL_ID}"}
+_RULE_PAIR = re.compile(r'([A-Za-z_]+(?:\{[^}]*\})?)\s*(==|!=|\+=|-=|:=|=)\s*"([^"]*)"')
 
 
 def check_system(report: Report, system: System) -> None:
@@ -130,12 +160,12 @@ def check_system(report: Report, system: System) -> None:
         else:
             report.add("system", "warn", f"{label} not found: {user} cannot load", fix)
     rules = _udev_rules(system.udev_dirs)
-    for what, vendors, fix in UDEV_RULES:
-        hits = [p.name for p, text in rules if any(f'"{v}"' in text for v in vendors)]
+    for target in UDEV_TARGETS:
+        hits = [p.name for p, text in rules if any(rule_grants(line, target) for line in _rule_lines(text))]
         if hits:
-            report.add("system", "ok", f"udev rule for {what}: {', '.join(sorted(set(hits)))}")
+            report.add("system", "ok", f"udev rule for {target.what}: {', '.join(sorted(set(hits)))}")
         else:
-            report.add("system", "warn", f"no udev rule for {what}: only root can open them", fix)
+            report.add("system", "warn", f"no udev rule gives this user the {target.what}", target.fix)
     groups = system.groups()
     if "video" in groups or system.is_root():
         report.add("system", "ok", "this user may open video devices (GelSight Mini)")
@@ -146,6 +176,51 @@ def check_system(report: Report, system: System) -> None:
             "this user is not in the 'video' group: the GelSight Mini's /dev/video node may be unreadable",
             "sudo usermod -aG video $USER, then log out and in again",
         )
+
+
+def rule_grants(line: str, target: UdevTarget) -> bool:
+    """Whether one udev rule line gives users access (MODE, GROUP, OWNER or the uaccess tag) to `target`'s node.
+
+    A rule naming the vendor alone counts, one naming other products of that vendor (a camera library's list)
+    does not, and neither does a rule for another subsystem or one that also matches on what is not checked."""
+    pairs = _RULE_PAIR.findall(line)
+    grants = any(
+        (key in ("MODE", "GROUP", "OWNER") and op in ("=", ":="))
+        or (key == "TAG" and op == "+=" and value == "uaccess")
+        for key, op, value in pairs
+    )
+    if not grants:
+        return False
+    node = {"SUBSYSTEM": target.subsystem, "KERNEL": target.kernel}
+    vendor_globs: list[str] = []
+    product_globs: list[str] = []
+    for key, op, value in pairs:
+        if op != "==":
+            continue
+        if key in _VENDOR_KEYS:
+            vendor_globs.append(value)
+        elif key in _PRODUCT_KEYS:
+            product_globs.append(value)
+        elif key in node:
+            if not _glob(node[key], value):
+                return False
+        elif key not in _MATCH_KEYS:
+            return False
+    return any(
+        all(_glob(vendor, g) for g in vendor_globs) and all(_glob(product, g) for g in product_globs)
+        for vendor, product in target.ids
+    )
+
+
+def _glob(text: str, pattern: str) -> bool:
+    """udev's match: shell glob patterns, alternatives separated by |, case-insensitive for hex ids."""
+    return any(fnmatch.fnmatchcase(text.lower(), alt.lower()) for alt in pattern.split("|"))
+
+
+def _rule_lines(text: str) -> list[str]:
+    """A rules file's rules, one per entry: comments dropped, backslash-continued lines joined."""
+    joined = re.sub(r"\\\n", " ", text)
+    return [line for line in joined.splitlines() if line.strip() and not line.lstrip().startswith("#")]
 
 
 def _udev_rules(dirs: Iterable[Path]) -> list[tuple[Path, str]]:
@@ -280,6 +355,8 @@ def measure_rates(report: Report, devices: dict[str, Device], seconds: float, *,
             t.start()
         for t in threads:
             t.join(timeout=seconds + 5.0)
+        # what the drivers found while streaming (timestamps fell back to system time, exposure not locked, ...)
+        notes = [(role, note) for role, d in opened.items() if isinstance(d, Noted) for note in d.notes()]
     for role, rate in results.items():
         report.rates.append(rate)
         if rate.measured_hz is None:
@@ -295,6 +372,8 @@ def measure_rates(report: Report, devices: dict[str, Device], seconds: float, *,
             report.add("rates", "warn", text + (f"; {rate.error}" if rate.error else ""), fix)
         else:
             report.add("rates", "ok", text)
+    for role, note in notes:
+        report.add("rates", "warn", f"{role}: {note}")
 
 
 def discovered_devices(found: list[Found]) -> dict[str, Device]:

@@ -15,7 +15,7 @@ from tests.fakes import pyrealsense2 as fake_rs
 
 def _system(tmp_path: Path, *, libs: set[str], rules: dict[str, str], groups: set[str]) -> System:
     folder = tmp_path / "rules.d"
-    folder.mkdir(exist_ok=True)
+    folder.mkdir(parents=True, exist_ok=True)
     for name, text in rules.items():
         (folder / name).write_text(text)
     return System(
@@ -67,6 +67,63 @@ def test_installed_udev_rules_and_groups_are_recognised(tmp_path: Path) -> None:
     assert [c for c in report.checks if c.status != "ok"] == []
     texts = " ".join(c.text for c in report.checks)
     assert "99-realsense-libusb.rules" in texts and "99-spacemouse.rules" in texts
+
+
+def test_a_udev_rule_counts_only_when_it_opens_the_rigs_own_devices(tmp_path: Path) -> None:
+    """Desktop rules files name Intel's and Logitech's vendor ids for other products all the time."""
+    elsewhere = {
+        # a camera library's list: the vendors, other products (a Logitech webcam, an Intel one)
+        "60-libgphoto2-6.rules": 'ATTRS{idVendor}=="046d", ATTRS{idProduct}=="0900", MODE="0664", GROUP="plugdev"\n'
+        'ATTRS{idVendor}=="8086", ATTRS{idProduct}=="0110", MODE="0664", GROUP="plugdev"\n',
+        # systemd's: hidraw nodes, but only those of security tokens
+        "70-uaccess.rules": 'SUBSYSTEM=="hidraw", ENV{ID_SECURITY_TOKEN}=="1", TAG+="uaccess"\n',
+        # an old librealsense file, from before the D455, plus its iio lines (another node)
+        "99-realsense-libusb.rules": '# RealSense\nSUBSYSTEMS=="usb", ATTRS{idVendor}=="8086", '
+        'ATTRS{idProduct}=="0b07", MODE:="0666", GROUP:="plugdev"\n'
+        'KERNEL=="iio*", ATTRS{idVendor}=="8086", ATTRS{idProduct}=="0ad5|0b5c", MODE:="0777"\n',
+        "99-spacemouse.rules": 'SUBSYSTEM=="usb", ATTRS{idVendor}=="256f", MODE="0666"\n',  # not hidraw
+    }
+    report = Report()
+    check_system(report, _system(tmp_path / "a", libs=set(), rules=elsewhere, groups={"video"}))
+    warned = [c.text for c in report.checks if c.status == "warn" and "udev rule" in c.text]
+    assert warned == [
+        "no udev rule gives this user the RealSense D455 (8086:0b5c)",
+        "no udev rule gives this user the SpaceMouse (hidraw)",
+    ]
+    fixes = " ".join(c.fix for c in report.checks)
+    assert "current 99-realsense-libusb.rules" in fixes and 'KERNEL=="hidraw*"' in fixes
+
+    working = {
+        # librealsense's current file (a line of it), and pyspacemouse's README rule for every hidraw node
+        "99-realsense-libusb.rules": 'SUBSYSTEMS=="usb", ATTRS{idVendor}=="8086", ATTRS{idProduct}=="0b5c", \\\n'
+        '    MODE:="0666", GROUP:="plugdev"\n',
+        "99-hidraw-permissions.rules": 'KERNEL=="hidraw*", SUBSYSTEM=="hidraw", MODE="0664", GROUP="plugdev"\n',
+    }
+    report = Report()
+    check_system(report, _system(tmp_path / "b", libs=set(), rules=working, groups={"video"}))
+    ok = [c.text for c in report.checks if c.status == "ok" and "udev rule" in c.text]
+    assert ok == [
+        "udev rule for RealSense D455 (8086:0b5c): 99-realsense-libusb.rules",
+        "udev rule for SpaceMouse (hidraw): 99-hidraw-permissions.rules",
+    ]
+    # a Logitech-made SpaceNavigator's own rule counts too
+    report = Report()
+    navigator = {
+        "s.rules": 'KERNEL=="hidraw*", ATTRS{idVendor}=="046D", ATTRS{idProduct}=="C626", MODE="0660"\n'
+    }
+    check_system(report, _system(tmp_path / "c", libs=set(), rules=navigator, groups=set()))
+    assert any(c.status == "ok" and "SpaceMouse" in c.text for c in report.checks)
+
+
+def test_every_warning_and_failure_counts_as_a_thing_to_fix() -> None:
+    report = Report()
+    report.add("rates", "fail", "front: the camera is not connected; check its USB cable")  # its fix in words
+    report.add("disk", "warn", "2 GB free", "free space")
+    report.add("disk", "ok", "fine")
+    assert report.format().endswith("2 thing(s) to fix, listed above.")
+    clean = Report()
+    clean.add("disk", "ok", "fine")
+    assert clean.format().endswith("nothing to fix.")
 
 
 def test_the_simulated_rig_is_measured_at_its_real_rates(tmp_path: Path) -> None:
@@ -140,6 +197,26 @@ def test_detected_cameras_are_listed_with_their_problems_and_measured(
     (rate,) = report.rates  # only the camera without problems is opened and measured
     assert rate.measured_hz is not None and 24.0 < rate.measured_hz < 36.0
     assert "camera 111122223333" in report.format()
+
+
+def test_what_a_driver_noticed_while_measured_is_reported(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A camera whose frames fall back to system time streams at full rate, but its timestamps are the host's
+    receive times: the doctor says so, with the driver's fix, instead of only "30 Hz, ok"."""
+    fake_rs.reset()
+    monkeypatch.setattr(fake_rs.context, "backend_error", None)
+    monkeypatch.setitem(sys.modules, "pyrealsense2", fake_rs)
+    try:
+        fake_rs.plug(fake_rs.FakeCamera("111122223333")).metadata = False  # no kernel UVC metadata
+        system = _system(tmp_path, libs=set(), rules={}, groups=set())
+        report = run_doctor(None, tmp_path, seconds=1.0, system=system)
+    finally:
+        fake_rs.reset()
+    (note,) = [c for c in report.checks if c.section == "rates" and "system_time" in c.text]
+    assert note.status == "warn" and note.text.startswith("camera 111122223333: ")
+    assert "kernel UVC metadata missing" in note.text and "udev rules" in note.text
+    assert note.text in report.format()
 
 
 @pytest.mark.parametrize("command", ["record", "app"])
