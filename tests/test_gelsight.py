@@ -416,3 +416,34 @@ def test_without_a_session_reference_calibrating_falls_back_to_the_first_frame(
     assert any("first tactile frame instead" in line for line in log)
     assert not reference_paths(tmp_path / "demos", "tactile")[1].exists()
     assert read_episode(result.path).tactile_reference is not None  # the episode's own first frame
+
+
+def test_vtam_record_keeps_and_marks_the_episode_the_sensor_was_unplugged_in(
+    tmp_path: Path, v4l2: FakeV4L2
+) -> None:
+    """Unplugged mid-episode: the episode is kept with what was recorded, marked, the operator is told which
+    sensor and what to check, and the session records no more (its next episodes would have no tactile)."""
+    import threading
+
+    camera = v4l2.plug()
+    lines: list[str] = []
+    plan = SessionPlan(out=tmp_path / "rec", episodes=3, seconds=8.0, operator="ada")
+    timer = threading.Timer(1.5, v4l2.unplug, args=(camera,))
+    timer.start()
+    try:
+        results = record_episodes(
+            plan, RigConfig.from_toml(rig_toml(tmp_path, v4l2)), SETTINGS, log=lines.append
+        )
+    finally:
+        timer.cancel()
+    (result,) = results
+    assert result.outcome.stop_reason == "device_error" and result.duration_s < 6.0
+    notes = result.outcome.notes
+    assert "no data from tactile" in notes and "GelSight Mini" in notes and "unplugged?" in notes
+    assert "USB cable" in notes  # what to check
+    assert result.counts["tactile"] > 10
+    episode = read_episode(result.path)
+    assert episode.outcome["stop_reason"] == "device_error"
+    assert len(episode.streams["tactile"].capture_ns) == result.counts["tactile"]
+    assert any("stopped: device_error" in line and "GelSight Mini" in line for line in lines)
+    assert any(line.startswith("stopping the session") for line in lines)

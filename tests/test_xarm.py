@@ -659,3 +659,37 @@ def test_an_arm_fault_while_recording_ends_the_episode_kept_and_marked(
         assert "the rig stopped the arm" in review.notes and "collision" in review.notes.lower()
         episode = s.keep("tab")
     assert read_episode(episode).outcome["stop_reason"] == "device_error"
+
+
+def test_vtam_record_keeps_and_marks_the_episode_the_arm_link_was_lost_in(
+    box: FakeController, tmp_path: Path
+) -> None:
+    """The Ethernet cable pulled mid-episode: the rig stops streaming at the arm, the episode is kept and marked
+    with the controller's IP and what to check, and the session records no more."""
+    from collect.recorder.recorder import RecorderSettings
+    from collect.session import SessionPlan, record_episodes
+    from dataset.episode import read_episode
+
+    path = tmp_path / "rig.toml"
+    path.write_text(RIG_TOML)
+    lines: list[str] = []
+    timer = threading.Timer(1.5, box.unplug)
+    timer.start()
+    try:
+        results = record_episodes(
+            SessionPlan(out=tmp_path / "rec", episodes=3, seconds=8.0),
+            RigConfig.from_toml(path),
+            RecorderSettings(min_free_bytes=1 << 20, planned_margin=0, reserve_bytes=1 << 20),
+            log=lines.append,
+        )
+    finally:
+        timer.cancel()
+    (result,) = results
+    assert result.outcome.stop_reason == "device_error" and result.duration_s < 6.0
+    notes = result.outcome.notes
+    assert "no data from arm" in notes and f"controller at {IP}" in notes and "Ethernet cable" in notes
+    assert result.counts["arm"] > 50  # ~100 Hz until the link went
+    sent = len(box.motion_commands())
+    assert sent > 10
+    assert read_episode(result.path).outcome["stop_reason"] == "device_error"
+    assert any(line.startswith("stopping the session") for line in lines)
