@@ -33,7 +33,7 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NoReturn
 
 import numpy as np
 
@@ -488,10 +488,7 @@ def convert(
                 _settle(report, EpisodeOutcome(source, "dropped", str(e)), progress, n, len(futures))
                 continue
             except ValueError as e:  # EpisodeError, or bad data the reader let through
-                error = _refuse(report, futures, source, e)
-                if error is e:
-                    raise
-                raise error from e
+                _refuse(report, futures, source, e)
             except Exception as e:
                 e.add_note(f"while preparing {source}")
                 raise
@@ -536,10 +533,7 @@ def convert(
                     outcome.frames += len(span)
                     records.append(_record(prepared, index, span, __version__))
             except ValueError as e:  # a frame that is not what the dataset holds, or an undecodable one
-                error = _refuse(report, futures, source, e)
-                if error is e:
-                    raise
-                raise error from e
+                _refuse(report, futures, source, e)
             except Exception as e:
                 e.add_note(f"while writing {source}")
                 raise
@@ -570,15 +564,18 @@ def _settle(
 
 def _refuse(
     report: ConvertReport, futures: list[tuple[Path, Any]], source: Path, error: ValueError
-) -> EpisodeError:
-    """Stop the conversion at `source`: cancel what is queued, record the failure, and return the error to
-    raise, an `EpisodeError` that names the file (the dataset is then left as it was, by `DatasetWriter`)."""
+) -> NoReturn:
+    """Stop the conversion at `source`: cancel what is queued, record the failure, and raise an
+    `EpisodeError` that names the file (the dataset is then left as it was, by `DatasetWriter`)."""
     for _, other in futures:
         other.cancel()
+    refused = error
     if not isinstance(error, EpisodeError):
-        error = EpisodeError(f"{source}: cannot convert it ({type(error).__name__}: {error})")
-    report.episodes.append(EpisodeOutcome(source, "failed", str(error)))
-    return error
+        refused = EpisodeError(f"{source}: cannot convert it ({type(error).__name__}: {error})")
+    report.episodes.append(EpisodeOutcome(source, "failed", str(refused)))
+    if refused is error:
+        raise error
+    raise refused from error
 
 
 def span_success(prepared: Prepared, span: Span) -> bool | None:
