@@ -42,7 +42,7 @@ from dataset.convert import ConvertOptions
 from dataset.episode import IMAGE_TOPICS
 from dataset.lerobot_writer import DatasetLockedError, features, image_key
 from web.curate_worker import ConversionJob, Worker
-from web.paths import DataRoot, PathError
+from web.paths import DataRoot, PathError, shown
 
 logger = logging.getLogger(__name__)
 
@@ -52,7 +52,8 @@ SyncQuality = Literal["ok", "bad", "unknown"]
 KINDS: tuple[Kind, ...] = ("recordings", "datasets")
 CAMERAS: tuple[str, ...] = tuple(IMAGE_TOPICS)
 LABELS: tuple[Label, ...] = ("success", "failure", "unlabelled")
-_FILE_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,250}$")  # a recording's file name, never a path
+# a recording's file name, never a path; with ".mcap" at most 255 bytes, what the file system takes
+_FILE_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,249}$")
 
 
 class EpisodeRow(TypedDict):
@@ -489,13 +490,15 @@ class Curation:
             files = sorted(base.glob("*.mcap"))
             if not 0 <= ref < len(files):
                 raise ValueError(f"recording {ref} is out of range: {kind}/{name} holds {len(files)}")
+            self.data.inside(files[ref], what=f"recording {files[ref].name!r}")
             return path, files[ref].name
         if not isinstance(ref, str) or not _FILE_RE.fullmatch(ref) or ".." in ref:
-            raise PathError(f"recording name {ref!r} is not allowed: name a file of the set, not a path")
+            raise PathError(f"recording name {shown(ref)} is not allowed: name a file of the set, not a path")
         file = ref if ref.endswith(".mcap") else f"{ref}.mcap"
         if not (base / file).is_file():
             where = f"the trash of {kind}/{name}" if deleted else f"{kind}/{name}"
             raise ValueError(f"no recording named {ref!r} in {where}")
+        self.data.inside(base / file, what=f"recording {file!r}")  # a symlink planted in the set
         return path, file
 
     def _episode_refs(

@@ -36,12 +36,14 @@ from collect.recorder.episode import Outcome
 from collect.rig import Rig
 from train.checkpoints import CHECKPOINTS
 from train.policy import TOKEN_ENV, RemotePolicy
-from web.paths import check_name
+from web.paths import check_name, shown
 from web.policy_process import SERVER, PolicyError, PolicyProcess
 from web.record import NotAllowed, RecordSession, Status
 from web.train import ACTIVE, TrainJobs
 
 EVAL_SET = "eval"  # DATA/recordings/eval: the trials, and results.md / results.csv
+# where the app's policy server runs: one argument of its command line, so one plain word
+DEVICE_RE = re.compile(r"cpu|cuda(:\d{1,2})?")
 
 PolicyState = Literal["none", "loading", "loaded", "failed"]
 
@@ -340,17 +342,18 @@ class Evaluation:
     def _resolve(self, name: str) -> Path:
         runs = self.session.data.area("runs")
         run, _, step = name.strip().partition("/")
-        if not run or not step:
+        if not run or not step or "/" in step:
             raise PolicyError(
-                f"cannot load the policy: {name!r} names no checkpoint; choose one as RUN/step_NNNNNN "
+                f"cannot load the policy: {shown(name)} names no checkpoint; choose one as RUN/step_NNNNNN "
                 "(no stage-II checkpoint yet: train one in the Train tab)"
             )
         folder = self.session.data.resolve("runs", run) / CHECKPOINTS / check_name(step, what="checkpoint")
         if not (folder / "model.safetensors").is_file():
             raise PolicyError(
-                f"cannot load the policy: there is no checkpoint {name!r} in {runs} "
+                f"cannot load the policy: there is no checkpoint {shown(name)} in {runs} "
                 "(choose one from the list; train one in the Train tab)"
             )
+        self.session.data.inside(folder, what=f"checkpoint {name.strip()!r}")  # a symlink planted in the run
         stage = self._stage(folder)
         if stage != 2:
             raise PolicyError(
@@ -368,6 +371,8 @@ class Evaluation:
         (`token`: its access token, by default $VTAM_POLICY_TOKEN; a server on loopback may need none)."""
         self._require(client)
         url, device = url.strip(), device.strip() or "cpu"
+        if not DEVICE_RE.fullmatch(device):
+            raise PolicyError(f"cannot load the policy: device {shown(device)} is not cpu, cuda or cuda:N")
         if url:
             if not re.fullmatch(r"wss?://[^\s/]+(/\S*)?", url):
                 raise PolicyError(

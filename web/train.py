@@ -33,7 +33,7 @@ from typing import Any, Literal
 
 from collect.files import write_json_atomic
 from train.checkpoints import CHECKPOINTS, LATEST
-from web.paths import DataRoot, check_name
+from web.paths import DataRoot, check_name, shown
 
 PRESETS = ("tiny", "small", "paper", "vision-only", "late-fusion", "no-force-reg")  # train.config.PRESETS
 TRAINER = (sys.executable, "-m", "vtam", "train")
@@ -42,6 +42,9 @@ STEP_RE = re.compile(r"^step_(\d+)$")
 INTERRUPTED = 130  # `vtam train` after Ctrl-C (SIGINT): a checkpoint was saved
 # flags the job sets itself; extra arguments may override anything else (e.g. --optim.lr)
 MANAGED_FLAGS = ("--preset", "--dataset", "--stage", "--steps", "--out", "--init", "--resume")
+# the trainer's other file and folder options (train.config.TrainConfig's Path fields): from the page they
+# must name a place inside the data root (relative to it, or absolute), so a run reads and writes nowhere else
+PATH_FLAGS = ("--vae-path", "--text-encoder", "--cache-dir", "--deepspeed")
 
 Status = Literal["running", "cancelling", "finished", "failed", "cancelled", "external"]
 ACTIVE: tuple[Status, ...] = ("running", "cancelling")
@@ -160,13 +163,7 @@ class TrainJobs:
             raise JobError("stage 1 trains the backbone from scratch: leave init empty (it is for stage 2)")
         if stage == 2 and not init:
             raise JobError("stage 2 trains on a stage-1 backbone: choose a finished stage-1 run as init")
-        if isinstance(extra_args, str):
-            raise JobError("extra_args is a list of arguments, e.g. shlex.split(text), not one string")
-        for arg in extra_args:
-            if arg.split("=", 1)[0] in MANAGED_FLAGS:
-                raise JobError(
-                    f"{arg.split('=', 1)[0]} is set by the job itself; remove it from the extra arguments"
-                )
+        extra = self._extra_args(extra_args)
         with self._lock:
             checkpoint = self._init_checkpoint(init) if init else None
             if run.exists():
@@ -174,7 +171,7 @@ class TrainJobs:
             argv = [*self.trainer, "--preset", preset, "--dataset", str(data_dir), "--stage", str(stage)]
             argv += ["--steps", str(steps), "--out", str(run)]
             argv += ["--init", str(checkpoint)] if checkpoint else []
-            argv += list(extra_args)
+            argv += extra
             self.data.area("runs").mkdir(parents=True, exist_ok=True)
             try:
                 run.mkdir()  # atomic: of two apps launching the same name, one gets the folder
@@ -211,9 +208,52 @@ class TrainJobs:
             write_json_atomic(run / JOB_FILE, record)
             return self._job(name)
 
+    def _extra_args(self, extra_args: Sequence[str]) -> list[str]:
+        """The extra arguments as the trainer gets them: no flag the job sets itself, and every file or folder
+        option confined to the data root (made absolute, so the run folder as working directory changes
+        nothing)."""
+        if isinstance(extra_args, str):
+            raise JobError("extra_args is a list of arguments, e.g. shlex.split(text), not one string")
+        out: list[str] = []
+        args = iter(extra_args)
+        for arg in args:
+            if not isinstance(arg, str) or "\0" in arg:
+                raise JobError(f"extra argument {shown(arg)} is not allowed: plain text only")
+            flag, eq, value = arg.partition("=")
+            flag = flag.replace("_", "-") if flag.startswith("--") else flag  # tyro takes --cache_dir too
+            if flag in MANAGED_FLAGS:
+                raise JobError(f"{flag} is set by the job itself; remove it from the extra arguments")
+            if flag not in PATH_FLAGS:
+                out.append(arg)
+                continue
+            if not eq:
+                value = next(args, "")
+            out.append(f"{flag}={self._inside_root(flag, value)}")
+        return out
+
+    def _inside_root(self, flag: str, value: str) -> Path:
+        if "\0" in value:
+            raise JobError(f"{flag} {shown(value)} is not allowed: plain text only")
+        if not value.strip() or value.startswith("-"):
+            raise JobError(f"{flag} needs a file or folder inside the data root {self.data.root}")
+        path = Path(value).expanduser()
+        real = (path if path.is_absolute() else self.data.root / path).resolve()
+        if not real.is_relative_to(self.data.root):
+            raise JobError(
+                f"{flag} {shown(value)} is outside the data root {self.data.root}: a run started from the app "
+                "reads and writes only there (copy it in, or start the run with `vtam train` in a shell)"
+            )
+        return real
+
     def _init_checkpoint(self, init: str) -> Path:
         """The checkpoint folder named by `RUN` or `RUN/step_NNNNNN`, which must be a finished stage-1 run's."""
         run_name, _, step = init.strip().partition("/")
+        if not run_name or "/" in step:
+            raise JobError(
+                f"init {shown(init)} is not allowed: name a finished stage-1 run as RUN or RUN/step_NNNNNN"
+            )
+        if step:  # the checkpoint's name is checked before anything is looked up
+            step = check_name(step, what="init checkpoint")
         run = self.data.resolve("runs", run_name)
         if not run.is_dir():
             raise JobError(f"init: no run named {run_name!r}")
@@ -222,10 +262,11 @@ class TrainJobs:
         pointer = run / CHECKPOINTS / LATEST
         if not step and not pointer.is_file():
             raise JobError(f"init: run {run_name!r} has no checkpoint")
-        step = check_name(step, what="checkpoint") if step else pointer.read_text().strip()
+        step = step or pointer.read_text().strip()
         folder = run / CHECKPOINTS / step
         if not STEP_RE.fullmatch(step) or not (folder / "model.safetensors").is_file():
             raise JobError(f"init: run {run_name!r} has no checkpoint {step!r}")
+        self.data.inside(folder, what=f"init: checkpoint {f'{run_name}/{step}'!r}")
         trained = _read_json(folder / "config.json") or {}
         if trained.get("stage") != 1:
             raise JobError(
@@ -282,6 +323,8 @@ class TrainJobs:
     def log_tail(self, name: str, lines: int = 200) -> str:
         """The last `lines` lines of the run's train.log ("" before it has any)."""
         path = self._run(name) / LOG_FILE
+        if path.is_symlink() and not path.resolve().is_relative_to(self.data.root):
+            return f"({LOG_FILE} of run {name!r} leads outside the data root: not shown)"
         try:
             with path.open("rb") as f:
                 end = f.seek(0, os.SEEK_END)
@@ -309,8 +352,8 @@ class TrainJobs:
         found = []
         for path in sorted(folder.glob("step_*")):
             match = STEP_RE.fullmatch(path.name)
-            if not match or not path.is_dir():
-                continue
+            if not match or not path.is_dir() or not path.resolve().is_relative_to(self.data.root):
+                continue  # not a checkpoint, or a symlink out of the data root
             try:  # the trainer may be deleting an old one right now
                 files = [f.stat() for f in path.iterdir() if f.is_file()]
             except FileNotFoundError:
