@@ -25,15 +25,20 @@ from mcap.reader import make_reader
 
 from collect.config import RigConfig, SimCameraConfig
 from collect.devices import DeviceError
+from collect.eval.protocol import EVAL_SEED
+from collect.eval.rollout import Pilot
 from collect.recorder.episode import read_sidecar
 from collect.recorder.recorder import RecorderSettings
 from collect.recorder.recover import is_complete
 from collect.session import silent_streams, wait_until_live
 from collect.sim.devices import SimArm, SimCamera
 from dataset.episode import read_episode
+from tests.policies import Still
 from tests.waiting import wait_for
+from web.evaluate import EVAL_SET, Evaluation, TrialRun
 from web.paths import DataRoot
 from web.record import NotAllowed, RecordSession, Setup, app_rig
+from web.train import TrainJobs
 
 SETTINGS = RecorderSettings(min_free_bytes=1 << 20, planned_margin=0, reserve_bytes=1 << 20)
 SETUP = Setup(countdown_s=0, operator="ada")
@@ -78,6 +83,7 @@ import sys, time
 from pathlib import Path
 from collect.session import wait_until_live
 from tests.test_web_faults import SETTINGS, SETUP, small_rig
+from web.evaluate import EVAL_SET, Evaluation, TrialRun
 from web.paths import DataRoot
 from web.record import RecordSession
 
@@ -94,19 +100,20 @@ with RecordSession(DataRoot(Path(sys.argv[1])), small_rig(seed=5), settings=SETT
 """
 
 
-def test_the_app_killed_mid_episode_recovers_it_on_restart_and_offers_it_for_review(tmp_path: Path) -> None:
-    data = tmp_path / "data"
-    child = subprocess.Popen(
-        [sys.executable, "-c", textwrap.dedent(CHILD), str(data)],
+def _killed_while_recording(child: str, data: Path) -> tuple[str, float]:
+    """Run `child` (it prints the episode's name, then the seconds recorded, ten times a second) until it has
+    recorded 3 s, then SIGKILL it; returns the episode's file name and the last seconds it printed."""
+    process = subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(child), str(data)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
         cwd=Path(__file__).parent.parent,
     )
     try:
-        assert child.stdout is not None
+        assert process.stdout is not None
         name, recorded = "", 0.0
-        for line in child.stdout:
+        for line in process.stdout:
             word, value = line.split()
             if word == "episode":
                 name = value
@@ -114,21 +121,32 @@ def test_the_app_killed_mid_episode_recovers_it_on_restart_and_offers_it_for_rev
                 break
         else:
             raise AssertionError(
-                f"the child stopped before recording 3 s: {child.stderr.read() if child.stderr else ''}"
+                f"the child stopped before recording 3 s: {process.stderr.read() if process.stderr else ''}"
             )
-        os.kill(child.pid, signal.SIGKILL)
-        assert child.wait(timeout=10) == -signal.SIGKILL
+        os.kill(process.pid, signal.SIGKILL)
+        assert process.wait(timeout=10) == -signal.SIGKILL
     finally:
-        if child.poll() is None:
-            child.kill()
-            child.wait()
-    path = data / "recordings" / SETUP.recordings / name
-    sidecar = read_sidecar(path)
-    assert sidecar is not None and sidecar["status"] == "recording" and not is_complete(path)  # really cut
-    # a second interrupted episode (a copy of the first): both are offered, one after the other
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    return name, recorded
+
+
+def _twin(path: Path) -> Path:
+    """A second interrupted episode beside `path` (a copy of it, sidecar and all)."""
     twin = path.with_name(f"{path.stem}b.mcap")
     shutil.copyfile(path, twin)
     shutil.copyfile(path.with_suffix(".json"), twin.with_suffix(".json"))
+    return twin
+
+
+def test_the_app_killed_mid_episode_recovers_it_on_restart_and_offers_it_for_review(tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    name, recorded = _killed_while_recording(CHILD, data)
+    path = data / "recordings" / SETUP.recordings / name
+    sidecar = read_sidecar(path)
+    assert sidecar is not None and sidecar["status"] == "recording" and not is_complete(path)  # really cut
+    twin = _twin(path)  # a second interrupted episode: both are offered, one after the other
 
     with RecordSession(DataRoot(data), small_rig(seed=5), settings=SETTINGS, setup=SETUP) as session:
         status = session.status()
@@ -172,6 +190,127 @@ def test_the_app_killed_mid_episode_recovers_it_on_restart_and_offers_it_for_rev
 
     with RecordSession(DataRoot(data), small_rig(seed=5), settings=SETTINGS, setup=SETUP) as session:
         assert session.status().state == "idle" and session.status().review is None  # reviewed once only
+
+
+CHILD_TRIAL = """
+import sys, time
+from pathlib import Path
+from collect.eval.protocol import EVAL_SEED
+from collect.eval.rollout import Pilot
+from collect.eval.rollout import Pilot
+from collect.session import wait_until_live
+from tests.policies import Still
+from tests.test_web_faults import SETTINGS, SETUP, small_rig
+from web.evaluate import EVAL_SET, TrialRun
+from web.evaluate import EVAL_SET, Evaluation, TrialRun
+from web.paths import DataRoot
+from web.record import RecordSession
+
+with RecordSession(DataRoot(Path(sys.argv[1])), small_rig(seed=5), settings=SETTINGS, setup=SETUP) as session:
+    wait_until_live(session.rig)
+    session.claim("tab")
+    policy = Still(checkpoint="fake/step_000003")
+    pilot = Pilot(policy, policy.spec, session.latest, task="")
+    folder = session.data.resolve("recordings", EVAL_SET)
+    trial = TrialRun(
+        pilot, folder=folder, instruction=SETUP.instruction, number=2, seed=EVAL_SEED + 2, seconds=120, label="still"
+    )
+    session.start_trial("tab", trial)
+    print("episode", session.status().episode, flush=True)
+    while True:  # the app's tick, until the test kills this process
+        session.tick()
+        assert session.status().state == "recording"
+        print("recording", session.recorder.elapsed_s(), flush=True)
+        time.sleep(0.1)
+"""
+
+
+def test_the_app_killed_mid_trial_offers_the_recovered_trial_for_review_and_scores_it(tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    name, recorded = _killed_while_recording(CHILD_TRIAL, data)
+    folder = data / "recordings" / EVAL_SET
+    path = folder / name
+    sidecar = read_sidecar(path)
+    assert sidecar is not None and sidecar["status"] == "recording" and not is_complete(path)  # really cut
+    twin = _twin(path)
+    spare = tmp_path / name  # a third copy, cut as it is now, for the end
+    shutil.copyfile(path, spare)
+    shutil.copyfile(path.with_suffix(".json"), spare.with_suffix(".json"))
+
+    with RecordSession(DataRoot(data), small_rig(seed=5), settings=SETTINGS, setup=SETUP) as session:
+        assert session.status().state == "idle"  # the demos set has nothing to recover
+        evaluation = Evaluation(session, TrainJobs(session.data))  # the Evaluate view opens the eval folder
+        try:
+            status = session.status()
+            review, trial = status.review, status.trial
+            assert status.state == "review" and review is not None and review.path == path
+            assert f"recovered trial {name}" in status.message and "1 more after it" in status.message
+            # the trial it was, from its sidecar: the Evaluate view shows it as this checkpoint's trial 3
+            assert trial is not None and (trial.checkpoint, trial.label) == ("fake/step_000003", "still")
+            assert (trial.number, trial.seed) == (2, EVAL_SEED + 2) and "killed" in trial.ended
+            assert (
+                review.stop_reason == "interrupted"
+                and "recovered after the recorder was killed" in review.notes
+            )
+            # all but at most the last second: the killed child had printed `recorded` seconds just before
+            assert recorded - 1.0 <= review.duration_s <= recorded + 1.0, (recorded, review.duration_s)
+            assert is_complete(path) and review.counts["front"] >= 2 * 30 and review.counts["arm"] >= 2 * 100
+            assert "pending 2" in evaluation.scores().table  # both unlabelled until they are reviewed
+
+            session.claim("a")
+            with pytest.raises(NotAllowed, match="review"):
+                session.start("a")
+            session.label("a", True, "placed before the crash")
+            assert session.keep("a") == path
+            sidecar = read_sidecar(path)
+            assert sidecar is not None and sidecar["status"] == "recovered"
+            extra = sidecar["episode"]["extra"]
+            assert extra["kind"] == "eval" and extra["checkpoint"] == "fake/step_000003"
+            assert (extra["trial"], extra["seed"], extra["label"]) == ("2", str(EVAL_SEED + 2), "still")
+            assert sidecar["outcome"]["success"] is True
+            assert "placed before the crash" in sidecar["outcome"]["notes"]
+            # counted like any trial: in the results table and in results.md, rebuilt when it was kept
+            assert (
+                "1/1" in evaluation.scores().table and "fake/step_000003 (still)" in evaluation.scores().table
+            )
+            assert "1/1 (100%" in (folder / "results.md").read_text()
+
+            status = session.status()
+            assert status.state == "review" and status.review is not None and status.review.path == twin
+            assert status.trial is not None and status.trial.checkpoint == "fake/step_000003"
+            assert session.discard("a") == twin  # discarded: not counted, the tables rebuilt without it
+            assert "1/1 (100%, 95% CI" in (folder / "results.md").read_text()
+            assert "pending" not in evaluation.scores().table
+            status = session.status()
+            assert status.state == "idle" and status.trial is None
+        finally:
+            evaluation.close()
+
+    with RecordSession(DataRoot(data), small_rig(seed=5), settings=SETTINGS, setup=SETUP) as session:
+        evaluation = Evaluation(session, TrainJobs(session.data))
+        try:
+            assert session.status().state == "idle" and session.status().review is None  # reviewed once only
+        finally:
+            evaluation.close()
+
+    # an eval folder first opened by a trial (another app held it when the Evaluate view opened): the
+    # recovered trial is offered before the new one starts
+    copy = _twin(spare)
+    third = folder / copy.name
+    copy.rename(third)
+    copy.with_suffix(".json").rename(third.with_suffix(".json"))
+    with RecordSession(DataRoot(data), small_rig(seed=5), settings=SETTINGS, setup=SETUP) as session:
+        wait_until_live(session.rig)
+        session.claim("a")
+        policy = Still(checkpoint="fake/step_000003")
+        pilot = Pilot(policy, policy.spec, session.latest, task="")
+        new = TrialRun(pilot, folder=folder, instruction="", number=3, seed=EVAL_SEED + 3, seconds=5)
+        with pytest.raises(NotAllowed, match=f"recovered trial {third.name}.*then start the next trial"):
+            session.start_trial("a", new)
+        status = session.status()
+        assert status.state == "review" and status.review is not None and status.review.path == third
+        assert status.trial is not None and status.trial.number == 2 and not session.recorder.recording
+        pilot.close()
 
 
 # ---- a device unplugged mid-episode -----------------------------------------------------------------------

@@ -25,7 +25,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -38,7 +38,7 @@ from train.checkpoints import CHECKPOINTS
 from train.policy import TOKEN_ENV, RemotePolicy
 from web.paths import check_name, shown
 from web.policy_process import SERVER, PolicyError, PolicyProcess
-from web.record import NotAllowed, RecordSession, Status
+from web.record import NotAllowed, RecordSession, Review, Status
 from web.train import ACTIVE, TrainJobs
 
 EVAL_SET = "eval"  # DATA/recordings/eval: the trials, and results.md / results.csv
@@ -228,6 +228,36 @@ class TrialRun:
         )
 
 
+def recovered_trial(extra: dict[str, Any], review: Review) -> TrialStatus | None:
+    """A trial the app was killed in, as recovered (`review`), from its episode's `extra`; None if the episode
+    is no trial. Its policy's figures and the sim's verdict were lost with the app."""
+    if extra.get("kind") != "eval":
+        return None
+
+    def whole(key: str) -> int:
+        try:
+            return int(extra.get(key) or 0)
+        except (TypeError, ValueError):
+            return 0
+
+    return TrialStatus(
+        checkpoint=str(extra.get("checkpoint") or "?"),
+        label=str(extra.get("label") or ""),
+        number=whole("trial"),
+        seed=whole("seed"),
+        seconds=review.duration_s,
+        driving_s=review.duration_s,
+        paused=False,
+        taken_over=False,
+        verdict=None,
+        ended="interrupted: the app was killed during the trial (recovered)",
+        failed=False,
+        figures="not known: the app was killed before the trial ended",
+        latency_ms=None,
+        control_hz=None,
+    )
+
+
 # ---- the Evaluate view's session ---------------------------------------------------------------------------
 
 
@@ -311,6 +341,7 @@ class Evaluation:
         self._stages: dict[Path, tuple[int, int | None]] = {}  # config.json: (mtime, stage)
         self._trials_key: tuple[int, float] | None = None
         self._trials: list[Trial] = []  # the eval folder's, read again when it changes
+        session.open_eval_folder(self.folder)  # trials a crash cut short are offered for review
 
     # ---- checkpoints ------------------------------------------------------------------------------------------
     def checkpoints(self) -> list[str]:

@@ -5,7 +5,9 @@ never touches an episode. An evaluation trial (web/evaluate.py's `TrialRun`) is 
 into the set "eval", during which a policy drives the arm: the same states, review, keep and discard.
 
 An episode a crash cut short (the app killed mid-recording) is recovered when its recording set is opened
-again and offered for review first, like one just recorded: it was never reviewed.
+again and offered for review first, like one just recorded: it was never reviewed. So is a trial, when the
+Evaluate view opens the eval folder (`open_eval_folder`): it keeps its checkpoint, seed and trial number, and
+keeping or discarding it rebuilds the results tables like any trial.
 
 Every method that changes something takes the calling tab's id and checks, under one lock, that the tab holds
 control and that the action is allowed in the current state: the page's disabled buttons are only a hint (any
@@ -164,6 +166,7 @@ class RecordSession:
         self._listeners: list[Callable[[], None]] = []
         # interrupted episodes recovered when the recording set was opened, each waiting for its review
         self._recovered: list[Path] = []
+        self._recovered_trial: TrialStatus | None = None  # the recovered episode in review is this trial
         self.rig: Rig
         self.recorder: Recorder
         self.monitor: RigMonitor
@@ -349,7 +352,9 @@ class RecordSession:
             if self.rig.stopped:
                 raise NotAllowed("the emergency stop is engaged: release it first")
             self._require_devices()
-            self._lock_eval_folder(trial.folder)
+            if self._lock_eval_folder(trial.folder) and self._review_recovered():  # a crash's trials first
+                self._changed()
+                raise NotAllowed(f"{self._message}; then start the next trial")
             self._trial = trial
             self._begin()
             if self._state != "recording":
@@ -510,7 +515,7 @@ class RecordSession:
                 version=self._version,
                 notes=device_notes(self.rig.devices),
                 tactile_reference=self._reference_status(),
-                trial=self._trial.status() if self._trial is not None else None,
+                trial=self._trial.status() if self._trial is not None else self._recovered_trial,
             )
 
     def objects(self) -> WorldSnapshot | None:
@@ -603,6 +608,7 @@ class RecordSession:
     def _after_review(self, message: str) -> None:
         self._review = None
         self._trial = None
+        self._recovered_trial = None
         if self._review_recovered():
             self._changed(f"{message}; {self._message}")
             return
@@ -630,18 +636,19 @@ class RecordSession:
             stack.enter_context(folder_lock(folder, what="recording"))
         except FolderLockedError as e:
             raise NotAllowed(str(e)) from e
-        recovered = recover_folder(folder, log=lambda _line: None)
+        recovered = _recover(folder)
         self._release_folder()
         self._folder_lock = stack
         self._references = SessionReferences(folder, self.rig)
         self._episode_index = len(list(folder.glob("*.mcap")))
-        self._recovered = [r.path for r in recovered if not r.already_complete and read_sidecar(r.path)]
+        self._recovered = [*self._recovered, *recovered]
         self._review_recovered()
 
     def _review_recovered(self) -> bool:
         """Offer the next episode recovered after a crash for review (label, keep or discard) like one just
         recorded: it was never reviewed. Returns whether there was one."""
         from dataset.episode import EpisodeError, read_episode
+        from web.evaluate import recovered_trial
 
         while self._recovered:
             path = self._recovered.pop(0)
@@ -666,34 +673,53 @@ class RecordSession:
                 sync_table="",
                 success=outcome.get("success"),
             )
+            extra = episode.info.get("extra")
+            self._recovered_trial = recovered_trial(extra, self._review) if isinstance(extra, dict) else None
             self._state = "review"
             waiting = f" ({len(self._recovered)} more after it)" if self._recovered else ""
+            what = "trial " if self._recovered_trial is not None else ""
             self._message = (
-                f"recovered {path.name}, interrupted by a crash: {self._review.duration_s:.1f} s kept{waiting}; "
-                "label it, then keep or discard it"
+                f"recovered {what}{path.name}, interrupted by a crash: {self._review.duration_s:.1f} s "
+                f"kept{waiting}; label it, then keep or discard it"
             )
             return True
         return False
 
     def _write_tables(self) -> None:
         """After a trial is kept or discarded: results.md and results.csv of its folder, rebuilt."""
-        if self._trial is not None and self._review is not None:
+        trial = self._trial is not None or self._recovered_trial is not None
+        if trial and self._review is not None:
             write_tables(self._review.path.parent)
 
-    def _lock_eval_folder(self, folder: Path) -> None:
-        """Hold the trials' folder for this app too (unless it is the recording set, already held)."""
+    def open_eval_folder(self, folder: Path) -> None:
+        """Hold the trials' folder for this app (the Evaluate view opens it) and offer the trials a crash cut
+        short for review, after any episode under review now. Another app holding it is no error here: the
+        first trial asks again."""
+        with self._lock:
+            try:
+                found = self._lock_eval_folder(folder)
+            except NotAllowed:
+                return
+            if found and self._state == "idle" and self._review_recovered():
+                self._changed()
+
+    def _lock_eval_folder(self, folder: Path) -> list[Path]:
+        """Hold the trials' folder for this app too (unless it is the recording set, already held); the trials
+        it recovers there join the queue of those waiting for review, and are returned."""
         if folder == self.data.resolve("recordings", self._setup.recordings):
-            return
+            return []
         if self._eval_lock is not None and self._eval_lock[0] == folder:
-            return
+            return []
         stack = contextlib.ExitStack()
         try:
             stack.enter_context(folder_lock(folder, what="evaluation"))
         except FolderLockedError as e:
             raise NotAllowed(str(e)) from e
-        recover_folder(folder, log=lambda _line: None)
+        found = _recover(folder)
         self._release_eval_folder()
         self._eval_lock = (folder, stack)
+        self._recovered = [*self._recovered, *found]
+        return found
 
     def _release_eval_folder(self) -> None:
         if self._eval_lock is not None:
@@ -711,6 +737,12 @@ class RecordSession:
         self._version += 1
         for listener in tuple(self._listeners):
             listener()
+
+
+def _recover(folder: Path) -> list[Path]:
+    """Recover the episodes a crash cut short in `folder`; returns those that need a review."""
+    recovered = recover_folder(folder, log=lambda _line: None)
+    return [r.path for r in recovered if not r.already_complete and read_sidecar(r.path)]
 
 
 def app_rig(seed: int = 0) -> RigConfig:
