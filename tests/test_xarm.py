@@ -6,6 +6,7 @@ import itertools
 import socket
 import threading
 import time
+import types
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import ModuleType
@@ -245,7 +246,18 @@ def test_the_shared_clamps_bring_an_arm_outside_the_workspace_back() -> None:
 
 
 # ---- controller errors, stop, resume -------------------------------------------------------------------------
-@pytest.mark.parametrize(("code", "words"), [(22, "hitting itself"), (31, "collision detected")])
+@pytest.mark.parametrize(
+    ("code", "words"),
+    [
+        (22, "hitting itself"),
+        (23, "joint reached its angle limit"),
+        (24, "faster than its limit"),
+        (31, "collision detected"),
+        (35, "safety boundary"),
+        (37, "abnormal motion in free drive"),
+        (60, "servo-mode TCP speed limit"),
+    ],
+)
 def test_controller_errors_surface_in_words_and_block_commands_until_resume(
     arm: XArm6, box: FakeController, code: int, words: str
 ) -> None:
@@ -266,6 +278,15 @@ def test_controller_errors_surface_in_words_and_block_commands_until_resume(
     assert arm.fault() is None and box.mode == 1 and box.state < 4
     assert latest(arm).error_code == 0
     assert arm.command_joints(fresh(arm)) is not None
+
+
+def test_a_controller_warning_is_a_note_in_words_and_stops_nothing(arm: XArm6, box: FakeController) -> None:
+    with box.lock:
+        box.warn_code = 11  # the controller's command cache is full
+    assert wait_for(lambda: any("controller warning 11" in n for n in arm.notes()))
+    (note,) = arm.notes()
+    assert "commands arrive faster than the controller runs them" in note and IP in note
+    assert arm.fault() is None and arm.command_joints(fresh(arm)) is not None
 
 
 def test_resume_with_the_red_button_pressed_says_to_release_it(arm: XArm6, box: FakeController) -> None:
@@ -309,6 +330,44 @@ def test_emergency_stop_from_another_thread_while_a_command_is_in_flight(
     assert arm.fault() is None  # our own stop is not a fault
     arm.resume()
     assert arm.command_joints(fresh(arm)) is not None
+
+
+def test_a_release_while_the_stop_thread_is_starting_waits_for_that_stop(
+    arm: XArm6, box: FakeController, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The rig's fault handler stops the arm while the operator releases the stop: resume() must see the stop
+    thread started (and wait for it), never one that is still being started."""
+    entered, go = threading.Event(), threading.Event()
+
+    class SlowStart(threading.Thread):
+        def start(self) -> None:
+            if self.name.endswith("-stop"):
+                entered.set()
+                go.wait(5.0)
+            super().start()
+
+    monkeypatch.setattr(
+        driver, "threading", types.SimpleNamespace(**{**vars(threading), "Thread": SlowStart})
+    )
+    stopper = threading.Thread(target=arm.stop)
+    stopper.start()
+    assert entered.wait(5.0)
+    errors: list[BaseException] = []
+
+    def release() -> None:
+        try:
+            arm.resume()
+        except BaseException as e:
+            errors.append(e)
+
+    releaser = threading.Thread(target=release)
+    releaser.start()
+    time.sleep(0.1)  # let it run into the stop being started
+    go.set()
+    stopper.join(5.0)
+    releaser.join(5.0)
+    assert errors == [] and len(box.emergency_stops) == 1
+    assert box.state < 4 and arm.command_joints(fresh(arm)) is not None  # released after the stop landed
 
 
 def test_losing_the_link_stops_sending_and_read_names_the_ip(arm: XArm6, box: FakeController) -> None:
@@ -673,14 +732,20 @@ def test_vtam_record_keeps_and_marks_the_episode_the_arm_link_was_lost_in(
     path = tmp_path / "rig.toml"
     path.write_text(RIG_TOML)
     lines: list[str] = []
-    timer = threading.Timer(1.5, box.unplug)
-    timer.start()
+    timer = threading.Timer(1.0, box.unplug)
+
+    def log(line: str) -> None:
+        # the cable pulled 1 s into the first episode, however long the rig took to start
+        lines.append(line)
+        if "recording" in line and timer.ident is None:
+            timer.start()
+
     try:
         results = record_episodes(
             SessionPlan(out=tmp_path / "rec", episodes=3, seconds=8.0),
             RigConfig.from_toml(path),
             RecorderSettings(min_free_bytes=1 << 20, planned_margin=0, reserve_bytes=1 << 20),
-            log=lines.append,
+            log=log,
         )
     finally:
         timer.cancel()
@@ -689,7 +754,6 @@ def test_vtam_record_keeps_and_marks_the_episode_the_arm_link_was_lost_in(
     notes = result.outcome.notes
     assert "no data from arm" in notes and f"controller at {IP}" in notes and "Ethernet cable" in notes
     assert result.counts["arm"] > 50  # ~100 Hz until the link went
-    sent = len(box.motion_commands())
-    assert sent > 10
+    assert len(box.motion_commands()) > 10  # the scripted operator drove it until then
     assert read_episode(result.path).outcome["stop_reason"] == "device_error"
     assert any(line.startswith("stopping the session") for line in lines)

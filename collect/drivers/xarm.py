@@ -165,6 +165,8 @@ class XArm6:
         self._warn_code = 0
         self._generation = 0  # bumped by resume(): error polls started before it are stale
         self._stopper: threading.Thread | None = None  # the software stop in progress, if any
+        # held only while the stop thread starts: resume() sees a started stop or none, never one mid-start
+        self._stopper_lock = threading.Lock()
         self._fault: str | None = None  # latched until resume(): a controller error, a stop from outside
         self._lost: str | None = None  # the link is gone; only a new open() helps
         self._timeouts = 0
@@ -544,8 +546,8 @@ class XArm6:
 
     # ---- stop, resume, free drive ----------------------------------------------------------------------------
     def stop(self) -> None:
-        """Emergency stop (the SDK's software stop, state 4). Takes no lock: safe from any thread, even while a
-        command is in flight; commands are refused from the first line on."""
+        """Emergency stop (the SDK's software stop, state 4). It never waits for a command in flight (only for
+        its own thread to start): safe from any thread, at any time; commands are refused from the first line on."""
         self._halted.set()
         api = self._api
         if api is None or self._lost is not None or not api.connected:
@@ -555,8 +557,9 @@ class XArm6:
         stopper = threading.Thread(
             target=self._software_stop, args=(api,), name=f"{self.name}-stop", daemon=True
         )
-        self._stopper = stopper
-        stopper.start()
+        with self._stopper_lock:
+            stopper.start()
+            self._stopper = stopper
         stopper.join(timeout=STOP_WAIT_S)
 
     def _software_stop(self, api: Any) -> None:
@@ -575,7 +578,8 @@ class XArm6:
             raise DeviceError(f"{self.name} is not open")
         if self._lost is not None:
             raise DeviceError(self._lost)
-        stopper = self._stopper
+        with self._stopper_lock:
+            stopper = self._stopper
         if stopper is not None:  # a stop still going on would land after the re-enable and stop the arm again
             stopper.join(timeout=5.0)
             if stopper.is_alive():
