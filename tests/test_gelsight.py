@@ -428,12 +428,16 @@ def test_vtam_record_keeps_and_marks_the_episode_the_sensor_was_unplugged_in(
     camera = v4l2.plug()
     lines: list[str] = []
     plan = SessionPlan(out=tmp_path / "rec", episodes=3, seconds=8.0, operator="ada")
-    timer = threading.Timer(1.5, v4l2.unplug, args=(camera,))
-    timer.start()
+    timer = threading.Timer(1.0, v4l2.unplug, args=(camera,))
+
+    def log(line: str) -> None:
+        # unplugged 1 s into the first episode, however long the rig took to start
+        lines.append(line)
+        if "recording" in line and timer.ident is None:
+            timer.start()
+
     try:
-        results = record_episodes(
-            plan, RigConfig.from_toml(rig_toml(tmp_path, v4l2)), SETTINGS, log=lines.append
-        )
+        results = record_episodes(plan, RigConfig.from_toml(rig_toml(tmp_path, v4l2)), SETTINGS, log=log)
     finally:
         timer.cancel()
     (result,) = results
