@@ -34,7 +34,7 @@ MIN_FREE_GB = 20.0  # below this, a day of recording does not fit
 
 @dataclass
 class Check:
-    section: str  # "system", "cameras", "tactile", "arm", "spacemouse", "disk", "rates"
+    section: str  # "system", "cameras", "tactile", "arm", "spacemouse", "disk", "inputs", "rates"
     status: Status
     text: str
     fix: str = ""  # what to do, when status is warn or fail
@@ -376,6 +376,23 @@ def measure_rates(report: Report, devices: dict[str, Device], seconds: float, *,
         report.add("rates", "warn", f"{role}: {note}")
 
 
+def check_inputs(report: Report, devices: dict[str, Device], *, named: bool) -> None:
+    """Open and close every device that does not stream (the teleop input: a SpaceMouse must be found and
+    readable); those that stream are opened by `measure_rates`."""
+    for role, device in devices.items():
+        if hasattr(device, "read"):
+            continue
+        try:
+            device.open()
+        except Exception as e:
+            message = str(e) if isinstance(e, DeviceError) else f"{device.name} failed to open: {e!r}"
+            report.add("inputs", "fail" if named else "warn", f"{role}: {message}")
+            continue
+        with contextlib.suppress(Exception):
+            device.close()
+        report.add("inputs", "ok", f"{role}: {device.name} opens")
+
+
 def discovered_devices(found: list[Found]) -> dict[str, Device]:
     """Devices to measure when no rig file names them: every camera and GelSight that was found."""
     from collect.config import BuildContext
@@ -407,6 +424,7 @@ def run_doctor(
             else discovered_devices(report.found)
         )
         if devices:
+            check_inputs(report, devices, named=rig is not None)
             measure_rates(report, devices, seconds, named=rig is not None)
         else:
             report.add("rates", "info", "no device to measure")

@@ -219,6 +219,40 @@ def test_what_a_driver_noticed_while_measured_is_reported(
     assert note.text in report.format()
 
 
+def test_a_spacemouse_the_rig_names_must_open(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The teleop input streams nothing to measure, but the doctor still opens it: an absent or unreadable
+    SpaceMouse is a failure that says what to check, before anyone tries to record with it."""
+    from tests.fakes import pyspacemouse as fake_sm
+
+    fake_sm.reset()
+    monkeypatch.setitem(sys.modules, "pyspacemouse", fake_sm)
+    rig = RigConfig.from_toml(_sim_rig(tmp_path, teleop='type = "spacemouse"'))
+    system = _system(tmp_path, libs=set(), rules={}, groups=set())
+    try:
+        absent = run_doctor(rig, tmp_path, seconds=0.3, system=system)
+        fake_sm.plug("SpaceMouseCompact", "/dev/hidraw3")
+        present = run_doctor(rig, tmp_path, seconds=0.3, system=system)
+    finally:
+        fake_sm.reset()
+    (fail,) = [c for c in absent.checks if c.section == "inputs"]
+    assert fail.status == "fail" and fail.text.startswith("teleop: SpaceMouse not found")
+    assert "udev" in fail.text and absent.failed
+    (ok,) = [c for c in present.checks if c.section == "inputs"]
+    assert (ok.status, ok.text) == ("ok", "teleop: SpaceMouse SpaceMouseCompact at /dev/hidraw3 opens")
+    assert not present.failed
+
+
+def _sim_rig(tmp_path: Path, *, teleop: str) -> Path:
+    path = tmp_path / "rig.toml"
+    path.write_text(
+        '[devices.front]\ntype = "sim-camera"\nwidth = 160\nheight = 120\n'
+        '[devices.wrist]\ntype = "sim-camera"\nwidth = 160\nheight = 120\n'
+        '[devices.tactile]\ntype = "sim-gelsight"\n[devices.arm]\ntype = "sim-xarm6"\n'
+        f'[devices.gripper]\ntype = "sim-gripper"\n[devices.teleop]\n{teleop}\n'
+    )
+    return path
+
+
 @pytest.mark.parametrize("command", ["record", "app"])
 def test_record_and_app_on_a_rig_whose_camera_is_absent_say_which_and_what_to_check(
     tmp_path: Path, command: str
