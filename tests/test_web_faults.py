@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import random
+import re
 import shutil
 import signal
 import subprocess
@@ -17,14 +18,14 @@ import textwrap
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
 
 from collect.config import RigConfig, SimCameraConfig
-from collect.devices import DeviceError
+from collect.devices import DeviceError, Role
 from collect.eval.protocol import EVAL_SEED
 from collect.eval.rollout import Pilot
 from collect.recorder.episode import read_sidecar
@@ -316,83 +317,89 @@ def test_the_app_killed_mid_trial_offers_the_recovered_trial_for_review_and_scor
 # ---- a device unplugged mid-episode -----------------------------------------------------------------------
 
 
-def test_a_camera_unplugged_mid_episode_stops_it_says_which_and_records_again_once_back(
-    session: RecordSession,
-) -> None:
-    camera = session.rig.devices["front"]
-    assert isinstance(camera, SimCamera)
-    session.claim("a")
-    session.start("a")
-    time.sleep(0.5)
-    camera.unplugged.set()
-    wait_for(lambda: session.status().state == "review", tick=session)
-    status = session.status()
-    review = status.review
-    assert review is not None and review.stop_reason == "device_error"
-    assert "no data from front" in review.notes and "sim-front disconnected" in review.notes
-    assert "DEVICE LOST" in status.message and "sim-front disconnected" in status.message
-    assert "Reconnect it" in status.message and review.path.name in status.message
-    assert not status.estopped  # a lost camera does not stop the arm: the operator still drives it
-    sidecar = read_sidecar(review.path)
-    assert sidecar is not None and sidecar["status"] == "complete"
-    assert len(read_episode(review.path).streams["front"].capture_ns) >= 5
-    first = session.keep("a")
-    with pytest.raises(NotAllowed, match=r"no data from front.*reconnect it"):
-        session.start("a")  # it would stop again at once
-    assert session.status().state == "idle"
-    camera.unplugged.clear()
-    _devices_back(session)
-    second = _record_and_keep(session, "a")
-    assert first != second and is_complete(first)
+@dataclass(frozen=True)
+class Unplug:
+    """One way a device goes away mid-episode, and what the operator must be told."""
+
+    name: str
+    stream: str  # the stream that goes silent
+    cut: Callable[[RecordSession, pytest.MonkeyPatch], Callable[[], None]]  # the fault; returns its repair
+    says: str  # the device's own error, in the episode's notes and the banner
+    banner: str  # how the banner starts (a regex): the rig may stop the arm before the stream's silence shows
+    stops_arm: bool  # never steer an arm whose state cannot be seen; a lost camera leaves it to the operator
+    frames: int  # the silent stream's frames the kept episode holds at least (0.5 s of it)
 
 
-def test_the_arm_unplugged_mid_episode_stops_the_rig_and_records_again_once_back(
-    session: RecordSession,
-) -> None:
+def _unplug(role: Role) -> Callable[[RecordSession, pytest.MonkeyPatch], Callable[[], None]]:
+    def cut(session: RecordSession, monkeypatch: pytest.MonkeyPatch) -> Callable[[], None]:
+        device = session.rig.devices[role]
+        assert isinstance(device, SimCamera | SimArm)
+        device.unplugged.set()
+        return device.unplugged.clear
+
+    return cut
+
+
+def _arm_state_lost(session: RecordSession, monkeypatch: pytest.MonkeyPatch) -> Callable[[], None]:
+    """The arm still takes commands but its state no longer arrives."""
     arm = session.rig.devices["arm"]
-    assert isinstance(arm, SimArm)
-    session.claim("a")
-    session.start("a")
-    time.sleep(0.5)
-    arm.unplugged.set()
-    wait_for(lambda: session.status().state == "review", tick=session)
-    status = session.status()
-    review = status.review
-    assert review is not None and review.stop_reason == "device_error"
-    assert status.estopped and arm.world.halted  # the rig stopped the arm itself
-    assert "sim-arm disconnected" in review.notes and "sim-arm disconnected" in status.message
-    assert "release the emergency stop" in status.message
-    assert len(read_episode(review.path).streams["arm"].capture_ns) >= 20
-    session.keep("a")
-    arm.unplugged.clear()
-    _devices_back(session)
-    with pytest.raises(NotAllowed, match="emergency stop"):
-        session.start("a")
-    session.resume("a")
-    assert not arm.world.halted
-    _record_and_keep(session, "a")
-
-
-def test_an_arm_whose_state_stream_stops_is_stopped_before_the_episode_ends(
-    session: RecordSession, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """The arm still takes commands but its state no longer arrives: never steer it blind."""
-    arm = session.rig.devices["arm"]
-    assert isinstance(arm, SimArm)
-    session.claim("a")
-    session.start("a")
-    time.sleep(0.3)
 
     def lost(timeout_s: float = 1.0) -> None:
         time.sleep(0.05)
         raise DeviceError("sim-arm: no state report (link lost)")
 
     monkeypatch.setattr(arm, "read", lost)
+    return monkeypatch.undo
+
+
+LOST, RIG_STOP = "DEVICE LOST", "DEVICE LOST|EMERGENCY STOP by the rig"
+UNPLUGS = [
+    Unplug("camera", "front", _unplug("front"), "sim-front disconnected", LOST, stops_arm=False, frames=5),
+    Unplug("arm", "arm", _unplug("arm"), "sim-arm disconnected", RIG_STOP, stops_arm=True, frames=20),
+    Unplug(
+        "arm-state", "arm", _arm_state_lost, "no state report (link lost)", LOST, stops_arm=True, frames=20
+    ),
+]
+
+
+@pytest.mark.parametrize("unplug", UNPLUGS, ids=[u.name for u in UNPLUGS])
+def test_a_device_lost_mid_episode_keeps_it_says_which_and_records_again_once_back(
+    session: RecordSession, monkeypatch: pytest.MonkeyPatch, unplug: Unplug
+) -> None:
+    arm = session.rig.devices["arm"]
+    assert isinstance(arm, SimArm)
+    session.claim("a")
+    session.start("a")
+    time.sleep(0.5)
+    repair = unplug.cut(session, monkeypatch)
     wait_for(lambda: session.status().state == "review", tick=session)
     status = session.status()
-    assert status.review is not None and status.review.stop_reason == "device_error"
-    assert "no data from arm" in status.review.notes and status.estopped and arm.world.halted
-    assert "DEVICE LOST" in status.message and "release the emergency stop" in status.message
+    review = status.review
+    assert review is not None and review.stop_reason == "device_error"
+    assert unplug.says in review.notes and unplug.says in status.message
+    assert re.match(unplug.banner, status.message), status.message
+    if status.message.startswith("DEVICE LOST"):
+        assert f"no data from {unplug.stream}" in review.notes
+        assert "Reconnect it" in status.message and review.path.name in status.message
+    assert status.estopped == arm.world.halted == unplug.stops_arm  # the rig stopped the arm itself, or not
+    assert ("release the emergency stop" in status.message) == unplug.stops_arm
+    sidecar = read_sidecar(review.path)
+    assert sidecar is not None and sidecar["status"] == "complete"
+    assert len(read_episode(review.path).streams[unplug.stream].capture_ns) >= unplug.frames
+    first = session.keep("a")
+    refusal = "emergency stop" if unplug.stops_arm else f"no data from {unplug.stream}.*reconnect it"
+    with pytest.raises(NotAllowed, match=refusal):
+        session.start("a")  # it would stop again at once
+    assert session.status().state == "idle"
+    repair()
+    _devices_back(session)
+    if unplug.stops_arm:
+        with pytest.raises(NotAllowed, match="emergency stop"):
+            session.start("a")
+        session.resume("a")
+        assert not arm.world.halted
+    second = _record_and_keep(session, "a")
+    assert first != second and is_complete(first)
 
 
 # ---- several tabs at once -----------------------------------------------------------------------------------
