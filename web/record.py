@@ -21,7 +21,6 @@ import contextlib
 import getpass
 import threading
 import time
-import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -29,17 +28,15 @@ from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
-from collect import __version__
-from collect.clock import now_ns
 from collect.config import RigConfig, TargetTeleopConfig
 from collect.devices import DeviceError, Frame, device_notes
 from collect.eval.protocol import write_tables
 from collect.files import FolderLockedError, folder_lock
 from collect.monitor import RigMonitor, StreamHealth
-from collect.recorder.episode import EpisodeInfo, Outcome, episode_stem, read_sidecar
+from collect.recorder.episode import Outcome, read_sidecar
 from collect.recorder.recorder import EpisodeResult, Recorder, RecorderError, RecorderSettings
 from collect.rig import GripperInput, Rig
-from collect.session import recover_folder, silence_note, silent_streams
+from collect.session import begin_episode, recover_folder, silence_note, silent_streams
 from collect.sim.state import WorldSnapshot
 from collect.sim.world import SimWorld
 from collect.tactile_reference import SessionReferences, TactileReference
@@ -535,37 +532,26 @@ class RecordSession:
         setup, trial = self._setup, self._trial
         if trial is not None:  # the trial's own scene (the sim places it from the seed; the arm goes home)
             self.rig.start_episode(trial.number, seed=trial.seed)
-        start = now_ns()
-        folder = trial.folder if trial is not None else self.data.resolve("recordings", setup.recordings)
-        index = trial.number if trial is not None else self._episode_index
-        path = folder / f"{episode_stem(setup.task, start, index)}.mcap"
-        info = EpisodeInfo(
-            episode_id=uuid.uuid4().hex,
-            task=setup.task,
-            instruction=setup.instruction,
-            operator=setup.operator,
-            rig=self.rig_config.to_dict(),
-            software_version=__version__,
-            start_time_ns=start,
-            extra=trial.extra()
-            if trial is not None
-            else {"kind": "demo", "index": str(self._episode_index), "seed": str(self._seed())},
-        )
-        if self._references is not None:
-            info.extra.update(self._references.episode_extra())
+        assert self._references is not None  # the recording set's, held from __enter__ on
+        demo = {"kind": "demo", "index": str(self._episode_index), "seed": str(self._seed())}
         try:
-            self.recorder.start(
-                path,
-                info,
+            path, _ = begin_episode(
+                self.recorder,
+                self.rig,
+                self._references,
+                trial.folder if trial is not None else self.data.resolve("recordings", setup.recordings),
+                task=setup.task,
+                instruction=setup.instruction,
+                operator=setup.operator,
+                rig_config=self.rig_config,
+                index=trial.number if trial is not None else self._episode_index,
+                extra=trial.extra() if trial is not None else demo,
                 planned_seconds=trial.seconds if trial is not None else min(setup.max_seconds, 120.0),
-                calibrations=self.rig.calibrations(),
             )
         except RecorderError as e:
             self._state = "idle"
             self._changed(f"cannot start recording: {e}")
             return
-        if self._references is not None:
-            self._references.write_into(self.recorder)  # the session's no-contact reference, if one fits
         if trial is not None:
             trial.begin(self.rig)
         elif setup.autopilot and self.teleop is not None:
