@@ -94,6 +94,7 @@ class Rig:
         self._stack = contextlib.ExitStack()
         self.teleop_enabled = threading.Event()
         self.teleop_enabled.set()
+        self._halting = threading.RLock()  # a stop and a resume take turns, so the last one called wins
         self._driver: TeleopInput | None = None  # drives the arm instead of the teleop input (a policy)
 
     # ---- lifecycle ----------------------------------------------------------------------------------------
@@ -181,22 +182,25 @@ class Rig:
 
     def emergency_stop(self) -> None:
         """Stop the arm now and stop streaming teleop commands to it."""
-        self.teleop_enabled.clear()
-        arm = self.devices.get("arm")
-        if isinstance(arm, Arm):
-            with contextlib.suppress(Exception):
-                arm.stop()
+        with self._halting:
+            self.teleop_enabled.clear()
+            arm = self.devices.get("arm")
+            if isinstance(arm, Arm):
+                with contextlib.suppress(Exception):
+                    arm.stop()
 
     def resume(self) -> None:
-        """Clear an emergency stop: the arm accepts commands again and teleop resumes from where it is."""
-        arm = self.devices.get("arm")
-        if isinstance(arm, Arm):
-            arm.resume()
-        teleop = self.devices.get("teleop")
-        if isinstance(teleop, Holdable):
-            teleop.hold()  # never resume toward a target set before the stop
-        self.errors.pop("teleop", None)
-        self.teleop_enabled.set()
+        """Clear an emergency stop: the arm accepts commands again and teleop resumes from where it is. A stop
+        still under way finishes first (else it would halt the arm after this, with the rig showing it running)."""
+        with self._halting:
+            arm = self.devices.get("arm")
+            if isinstance(arm, Arm):
+                arm.resume()
+            teleop = self.devices.get("teleop")
+            if isinstance(teleop, Holdable):
+                teleop.hold()  # never resume toward a target set before the stop
+            self.errors.pop("teleop", None)
+            self.teleop_enabled.set()
 
     def drive(self, driver: TeleopInput | None) -> None:
         """Let `driver` (a policy's pilot) command the arm in place of the teleop input, from the next control

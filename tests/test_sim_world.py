@@ -89,6 +89,36 @@ def test_emergency_stop_holds_the_arm_until_resumed() -> None:
     np.testing.assert_allclose(world.step_for_test(1.0).joints, target, atol=1e-6)
 
 
+def test_a_resume_while_a_stop_is_under_way_waits_for_it_so_the_rig_and_arm_agree() -> None:
+    import threading
+
+    from collect.rig import Rig
+
+    rig = Rig()
+    arm = rig.devices["arm"]
+    world = arm.world  # type: ignore[attr-defined]
+    in_stop, release = threading.Event(), threading.Event()
+    stop = arm.stop
+
+    def slow_stop() -> None:  # an xArm's stop takes a controller round trip
+        in_stop.set()
+        release.wait(5)
+        stop()
+
+    arm.stop = slow_stop  # type: ignore[method-assign]
+    stopping = threading.Thread(target=rig.emergency_stop)
+    stopping.start()
+    assert in_stop.wait(5)
+    resuming = threading.Thread(target=rig.resume)
+    resuming.start()
+    resuming.join(0.3)
+    assert resuming.is_alive()  # the operator's Release waits for the stop in flight
+    release.set()
+    stopping.join(5)
+    resuming.join(5)
+    assert rig.teleop_enabled.is_set() and not world.halted  # resumed last, and the arm agrees
+
+
 # ---- the fragile chip -------------------------------------------------------------------------------------
 
 
