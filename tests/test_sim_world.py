@@ -93,10 +93,12 @@ def test_a_resume_while_a_stop_is_under_way_waits_for_it_so_the_rig_and_arm_agre
     import threading
 
     from collect.rig import Rig
+    from collect.sim.devices import SimArm
 
     rig = Rig()
     arm = rig.devices["arm"]
-    world = arm.world  # type: ignore[attr-defined]
+    assert isinstance(arm, SimArm)
+    world = arm.world
     in_stop, release = threading.Event(), threading.Event()
     stop = arm.stop
 
