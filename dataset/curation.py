@@ -50,6 +50,7 @@ import random
 import re
 import secrets
 import shutil
+import struct
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass
@@ -274,10 +275,7 @@ def _mcap_facts(path: Path) -> dict[str, Any]:
             reader = make_reader(f)
             summary = reader.get_summary()
             metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-        except (
-            McapError,
-            EOFError,
-        ) as e:  # e.g. a file without its footer yet: garbage where the summary goes
+        except (McapError, EOFError, struct.error) as e:  # e.g. no footer yet, or fewer bytes than a header
             raise ValueError(f"{incomplete} ({e})") from e
         if summary is None:
             raise ValueError(incomplete)

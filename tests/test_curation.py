@@ -400,3 +400,18 @@ def test_a_recording_without_sidecar_is_listed_and_labelled_from_its_mcap(folder
     episode = read_episode(mcap)
     assert episode.outcome["success"] is True
     assert episode.info["task"] == "pick_place_chip"  # still from the MCAP's own metadata
+
+
+@pytest.mark.parametrize(
+    "content", [b"", b"\x89MC", b"\x89MCAP0\r\n\x01\x02"], ids=["empty", "4 bytes", "a header"]
+)
+def test_a_stub_mcap_without_sidecar_is_listed_as_unreadable_and_hides_nothing(
+    folder: Path, content: bytes
+) -> None:
+    """A file cut within its first bytes (a recorder killed as it opened the file) must not break the list."""
+    before = [e.file for e in curation.list_episodes(folder)]
+    (folder / "zz_stub.mcap").write_bytes(content)
+    listed = curation.list_episodes(folder)
+    assert [e.file for e in listed] == sorted([*before, "zz_stub.mcap"])
+    stub = next(e for e in listed if e.file == "zz_stub.mcap")
+    assert (stub.frames, stub.task, stub.success) == (0, "", None)

@@ -48,7 +48,7 @@ class TrainTab:
             self.init = gui.add_dropdown("Stage-1 run (stage 2)", (NONE,), visible=False)
             self.steps = gui.add_number("Steps", 200, min=1, max=10_000_000, step=1)
             self.name = gui.add_text("Run name", "")
-            self.extra = gui.add_text("More options", "", hint="e.g. --batch-size 4 --lr 1e-4")
+            self.extra = gui.add_text("More options", "", hint="e.g. --optim.batch-size 4 --optim.lr 1e-4")
             self.launch = gui.add_button("Start training", color="green", icon=viser.Icon.PLAYER_PLAY)
         with gui.add_folder("Runs"):
             self.run = gui.add_dropdown("Run", (NONE,))
