@@ -409,7 +409,7 @@ def test_a_stub_mcap_without_sidecar_is_listed_as_unreadable_and_hides_nothing(
     folder: Path, content: bytes
 ) -> None:
     """A file cut within its first bytes (a recorder killed as it opened the file) must not break the list."""
-    before = [e.file for e in curation.list_episodes(folder)]
+    before = [str(e.file) for e in curation.list_episodes(folder)]
     (folder / "zz_stub.mcap").write_bytes(content)
     listed = curation.list_episodes(folder)
     assert [e.file for e in listed] == sorted([*before, "zz_stub.mcap"])
