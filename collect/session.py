@@ -18,7 +18,7 @@ from typing import Protocol, runtime_checkable
 from collect import __version__
 from collect.clock import now_ns
 from collect.config import RigConfig
-from collect.devices import DeviceError, device_notes
+from collect.devices import Device, DeviceError, Role, device_notes
 from collect.files import folder_lock, write_json_atomic
 from collect.recorder.episode import (
     EpisodeInfo,
@@ -148,6 +148,7 @@ def _record(
             except KeyboardInterrupt:
                 reason = "interrupted"
             success = judge.succeeded() if judge is not None else None
+            notes = with_device_notes(notes, rig.devices)
             result = recorder.stop(Outcome(success=success, stop_reason=reason, notes=notes))
             results.append(result)
             log(episode_summary(result, rig.errors, device_notes(rig.devices)))
@@ -261,6 +262,14 @@ def wait_until_live(rig: Rig, timeout_s: float = 10.0) -> None:
     raise DeviceError(
         f"no data from {', '.join(silent)} after {timeout_s:.0f} s" + (f" ({details})" if details else "")
     )
+
+
+def with_device_notes(notes: str, devices: dict[Role, Device]) -> str:
+    """What the devices noted (a camera whose timestamps fell back to system time, a sensor below its rate, a
+    controller warning), then an episode's outcome notes: the file says so, not only the screen. The notes'
+    last line stays the reason the episode ended."""
+    noted = [f"[{role}] {text}" for role, texts in device_notes(devices).items() for text in texts]
+    return "\n".join(line for line in (*noted, notes) if line)
 
 
 def episode_summary(

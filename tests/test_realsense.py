@@ -452,3 +452,18 @@ def test_vtam_record_keeps_and_marks_the_episode_a_camera_was_unplugged_in(
     episode = read_episode(result.path)
     assert episode.outcome["stop_reason"] == "device_error"
     assert any(line.startswith("stopping the session") for line in lines)
+
+
+def test_a_fallback_to_system_time_is_written_into_the_episode(
+    camera: fake_rs.FakeCamera, tmp_path: Path
+) -> None:
+    """Whoever trains on the episode later learns its front timestamps were receive times, not capture times."""
+    from collect.session import SessionPlan, record_episodes
+
+    camera.metadata = False  # no kernel UVC metadata from the start: every frame is in system_time
+    plan = SessionPlan(out=tmp_path / "rec", episodes=1, seconds=1.5, operator="ada")
+    (result,) = record_episodes(plan, _rig_config(), SETTINGS, log=lambda line: None)
+    notes = read_episode(result.path).outcome["notes"]
+    assert "[front] front camera (RealSense serial 111): frame timestamps are in system_time" in notes
+    sidecar = json.loads(result.sidecar.read_text())
+    assert sidecar["outcome"]["notes"] == notes

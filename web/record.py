@@ -36,7 +36,7 @@ from collect.monitor import RigMonitor, StreamHealth
 from collect.recorder.episode import Outcome, read_sidecar
 from collect.recorder.recorder import EpisodeResult, Recorder, RecorderError, RecorderSettings
 from collect.rig import GripperInput, Rig
-from collect.session import begin_episode, recover_folder, silence_note, silent_streams
+from collect.session import begin_episode, recover_folder, silence_note, silent_streams, with_device_notes
 from collect.sim.state import WorldSnapshot
 from collect.sim.world import SimWorld
 from collect.tactile_reference import SessionReferences, TactileReference
@@ -571,6 +571,7 @@ class RecordSession:
             sim_success = None if not self._trial.sim else verdict == "success"
         else:
             sim_success = teleop.ground_truth() if teleop is not None else None
+        outcome.notes = with_device_notes(outcome.notes, self.rig.devices)
         result = self.recorder.stop(outcome)
         self.last_result = result
         in_set = result.path.parent == self.data.resolve("recordings", self._setup.recordings)

@@ -36,6 +36,7 @@ from collect.session import (
     silence_note,
     silent_streams,
     wait_until_live,
+    with_device_notes,
 )
 from collect.tactile_reference import SessionReferences
 from train.policy import Policy
@@ -307,6 +308,7 @@ def _trial(
     success: bool | None = (decided == "success") if verdict is not None else None
     if success is None and ask is not None and reason not in ("interrupted", "device_error"):
         success = ask(trial, task)  # the recording runs on while the operator answers; the arm holds
+    notes = with_device_notes(notes, rig.devices)
     result = recorder.stop(Outcome(success=success, stop_reason=reason, notes=notes))
     log(episode_summary(result, rig.errors, device_notes(rig.devices)))
     return TrialResult(result, task.name, seed, decided, stats, limited.count)
