@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import re
 import socket
 import threading
 import time
@@ -752,7 +753,9 @@ def test_vtam_record_keeps_and_marks_the_episode_the_arm_link_was_lost_in(
     (result,) = results
     assert result.outcome.stop_reason == "device_error" and result.duration_s < 6.0
     notes = result.outcome.notes
-    assert "no data from arm" in notes and f"controller at {IP}" in notes and "Ethernet cable" in notes
+    # the gripper shares the arm's link: whichever stream the session or the recorder finds silent first is named
+    assert re.search(r"no data from (arm|gripper)", notes), notes
+    assert f"controller at {IP}" in notes and "Ethernet cable" in notes
     assert result.counts["arm"] > 50  # ~100 Hz until the link went
     assert len(box.motion_commands()) > 10  # the scripted operator drove it until then
     assert read_episode(result.path).outcome["stop_reason"] == "device_error"
