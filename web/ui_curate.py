@@ -242,8 +242,7 @@ class CurateTab:
                     raise ValueError("unreadable thumbnail")
                 rgb = cv2.resize(np.ascontiguousarray(bgr[:, :, ::-1]), (w, h))
             except (ValueError, OSError, RuntimeError) as e:
-                rgb = np.zeros((h, w, 3), np.uint8)
-                cv2.putText(rgb, str(e)[:24], (4, h // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 90, 90), 1)
+                rgb = _unreadable(e)
             y, x = (i // SHEET_COLUMNS) * h, (i % SHEET_COLUMNS) * w
             sheet[y : y + h, x : x + w] = rgb
             cv2.putText(sheet, str(i), (x + 5, y + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2)
@@ -276,15 +275,15 @@ class CurateTab:
         if source is None or row is None:
             return
         t = float(self.scrub.value)
-        views = [
-            cv2.resize(
-                self.curation.frame(
-                    source[0], source[1], row["ref"], t_s=t, camera=c, deleted=row["deleted"]
-                ),
-                THUMB,
-            )
-            for c in ("front", "wrist", "tactile")
-        ]
+        views = []
+        for camera in ("front", "wrist", "tactile"):
+            try:  # an episode still being recorded (or damaged) has no frames to show yet: say so in its place
+                image = self.curation.frame(
+                    source[0], source[1], row["ref"], t_s=t, camera=camera, deleted=row["deleted"]
+                )
+                views.append(cv2.resize(image, THUMB))
+            except (ValueError, OSError, RuntimeError) as e:
+                views.append(_unreadable(e))
         self.frame.image = np.concatenate(views, axis=1)
 
     # ---- conversion -----------------------------------------------------------------------------------------
@@ -344,3 +343,11 @@ class CurateTab:
         else:
             self.c_status.content = f"**{state}**: {job.get('error') or ''}"
         self.c_progress.visible = state != "done"
+
+
+def _unreadable(error: Exception) -> np.ndarray:
+    """A thumbnail-sized tile with the start of the error in red, where a picture could not be read."""
+    w, h = THUMB
+    tile = np.zeros((h, w, 3), np.uint8)
+    cv2.putText(tile, str(error)[:24], (4, h // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 90, 90), 1)
+    return tile
