@@ -63,6 +63,14 @@ def button(page: Any, name: str) -> Any:
     return page.get_by_role("button", name=re.compile(rf"^\s*{re.escape(name)}\s*$"))
 
 
+def field(page: Any, label: str) -> Any:
+    """The visible input labelled `label`. Viser's <label for> names an id its input does not carry, so
+    get_by_label finds nothing: this is the input of the innermost visible row holding both."""
+    rows = page.locator("div").filter(visible=True)
+    row = rows.filter(has=page.get_by_text(label, exact=True)).filter(has=page.locator("input")).last
+    return row.locator("input").first
+
+
 def screenshot(page: Any, name: str) -> Path:
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     path = ARTIFACTS / f"{name}.png"

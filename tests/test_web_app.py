@@ -15,11 +15,14 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from playwright.sync_api import expect
 
 from collect.recorder.episode import read_sidecar
 from collect.recorder.recorder import RecorderSettings
-from tests.browser import button, chromium, open_app, screenshot
+from tests.browser import button, chromium, field, open_app, screenshot
+from tests.waiting import wait_for
 from web.app import App, AppOptions
+from web.paths import AREAS
 from web.record import Setup
 
 pytestmark = pytest.mark.timeout(1200)
@@ -198,3 +201,112 @@ def test_vtam_app_serves_on_loopback_and_prints_its_url(tmp_path: Path) -> None:
         proc.terminate()
         proc.wait(timeout=90)
     assert proc.returncode == 0
+
+
+def _refused(page: Any, problem: str, *, shot: str | None = None) -> None:
+    """A red notification naming `problem` is on the page (then `shot` is taken); closing it makes room for
+    the next one."""
+    alert = page.get_by_role("alert").filter(has_text=problem).first
+    alert.wait_for()
+    assert "red" in (alert.get_attribute("style") or ""), alert.get_attribute("style")
+    if shot is not None:
+        screenshot(page, shot)
+    page.evaluate(  # by hand: it may close by itself (after 6 s) before a click lands
+        "text => document.querySelectorAll('[role=alert]').forEach("
+        "a => a.innerText.includes(text) && a.querySelector('button')?.click())",
+        problem,
+    )
+
+
+def _shows(input_: Any, value: str) -> None:
+    expect(input_).to_have_value(value, timeout=60_000)  # the server's answer, through a loaded machine
+
+
+def _around(root: Path) -> set[Path]:
+    """The data root's siblings and what lies in it and in its areas: where a name with `..` would land."""
+    areas = [root / area for area in AREAS]
+    return {p for folder in (root.parent, root, *areas) for p in folder.iterdir()}
+
+
+def test_typed_values_that_are_refused_leave_the_page_showing_what_is_in_force(
+    app: App, page: Any, tmp_path: Path
+) -> None:
+    """Names that would leave the data root and numbers out of range, typed into the page (issues 5 and 8):
+    each gets a red notification that names the problem, a Setup field shows the value in force again, and
+    nothing changes in the session or on disk."""
+    status = app.session.status()
+    me, setup = status.controller, status.setup
+    assert me is not None and status.state == "idle"
+    demos = app.data.resolve("recordings", setup.recordings)
+    if not any(demos.glob("*.mcap")):  # an episode for Convert to refuse (the first test's, when it ran)
+        app.session.start(me)
+        wait_for(lambda: app.session.status().counts.get("front", 0) > 0, 60)
+        app.session.stop(me)
+        app.session.keep(me)
+    if not app.data.names("datasets"):  # Train lists every folder there and checks the run name first
+        (app.data.area("datasets") / "typed").mkdir()
+    before, conversions, runs = _around(app.data.root), app.curation.conversions(), app.jobs.jobs()
+    absolute = str(tmp_path / "abs")
+
+    page.get_by_role("tab", name="Record").click()
+    if not field(page, "Recording set").is_visible():
+        page.get_by_text("Setup", exact=True).click()  # a folder closed by default
+    recordings = field(page, "Recording set")
+    for typed in ("../outside", absolute):
+        recordings.click()
+        page.keyboard.press("Control+A")
+        recordings.press_sequentially(typed)  # key by key: the page sends every keystroke
+        button(page, "Apply names").click()
+        _refused(page, f"recording set {typed!r} is not allowed", shot="record-setup-refused")
+        _shows(recordings, setup.recordings)
+    task = field(page, "Task")
+    task.fill("")
+    button(page, "Apply names").click()
+    _refused(page, "the task needs a name")
+    _shows(task, setup.task)
+    for label, typed, problem, shown in (
+        ("Countdown (s)", "-5", "countdown must be between 0 and 60 seconds", "0"),
+        ("Max length (s)", "0", "the maximum episode length must be between 1 s and 1 hour", "300"),
+    ):
+        number = field(page, label)
+        number.fill(typed)  # a number is sent, and refused, as it is typed
+        _refused(page, problem)
+        _shows(number, shown)
+    assert app.session.status().setup == setup
+
+    page.get_by_role("tab", name="Curate").click()
+    source = field(page, "Source")
+    if source.input_value() != f"recordings/{setup.recordings}":
+        choose(page, source.input_value(), f"recordings/{setup.recordings}")
+    _text(page, re.compile(r"^[1-9]\d* episodes")).wait_for()
+    dataset = field(page, "Dataset name")
+    for typed in ("../outside", str(tmp_path / "dataset")):
+        dataset.fill(typed)
+        button(page, "Convert").click()
+        _refused(page, f"dataset name {typed!r} is not allowed")
+    assert app.curation.conversions() == conversions
+
+    page.get_by_role("tab", name="Train").click()
+    run = field(page, "Run name")
+    for typed in ("stage1/../../outside", "a/b"):
+        run.fill(typed)
+        button(page, "Start training").click()
+        _refused(page, f"run name {typed!r} is not allowed", shot="train-run-name-refused")
+    assert [j.name for j in app.jobs.jobs()] == [j.name for j in runs]
+
+    assert app.session.status().setup == setup
+    assert _around(app.data.root) == before
+    assert not (app.data.root / "outside").exists() and not (app.data.root.parent / "outside").exists()
+    assert not any(tmp_path.iterdir())  # nothing at the absolute paths typed
+
+    # a good name typed key by key takes effect whole when applied: one new recording set, not one per prefix
+    page.get_by_role("tab", name="Record").click()
+    recordings.click()
+    page.keyboard.press("Control+A")
+    recordings.press_sequentially("bench2")
+    button(page, "Apply names").click()
+    wait_for(lambda: app.session.status().setup.recordings == "bench2", 60)
+    assert _around(app.data.root) - before == {app.data.area("recordings") / "bench2"}
+    recordings.fill(setup.recordings)
+    button(page, "Apply names").click()
+    wait_for(lambda: app.session.status().setup == setup, 60)

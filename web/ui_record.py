@@ -22,6 +22,9 @@ if TYPE_CHECKING:
     from web.live import LiveFeed
 
 CAMERAS = ("front", "wrist", "tactile")
+# typed names take effect with the Setup's Apply button, not key by key: viser sends every keystroke, and each
+# prefix would be applied (a recording set is a folder) or refused and rolled back under the operator's fingers
+NAME_FIELDS = ("recordings", "task", "instruction", "operator")
 NUDGE_M = 0.01  # one key press moves the target this far
 KEYS = (
     "**Keys** &nbsp; `Space` start / stop &nbsp; `Esc` emergency stop &nbsp; `1` success &nbsp; `2` failure "
@@ -198,8 +201,15 @@ class RecordTab:
                 "autopilot": gui.add_checkbox("Autopilot (sim operator)", setup.autopilot),
                 "sound": gui.add_checkbox("Sound cue at start", setup.sound),
             }
+            self.apply = gui.add_button(
+                "Apply names",
+                icon=viser.Icon.CHECK,
+                hint="the recording set, task, instruction and operator take effect when applied",
+            )
         for name, handle in self.fields.items():
-            handle.on_update(lambda _, name=name, handle=handle: self._configure(name, handle))
+            if name not in NAME_FIELDS:  # numbers and switches: one update per change, applied at once
+                handle.on_update(lambda _, name=name, handle=handle: self._configure(name, handle))
+        self.apply.on_click(lambda _: self._apply_names())
 
         with gui.add_folder("Devices"):
             self.devices = gui.add_markdown("")
@@ -257,6 +267,13 @@ class RecordTab:
         value = handle.value
         if not notify_errors(self.client, lambda: self.session.configure(self.id, **{name: value})):
             set_value(handle, getattr(self.session.status().setup, name))  # show what is really in force
+
+    def _apply_names(self) -> None:
+        """Apply each name field that was edited; a refused one shows the name in force again."""
+        setup = self.session.status().setup
+        for name in NAME_FIELDS:
+            if self.fields[name].value != getattr(setup, name):
+                self._configure(name, self.fields[name])
 
     def _capture_reference(self) -> None:
         taken = self.session.capture_tactile_reference(self.id)
@@ -333,7 +350,7 @@ class RecordTab:
             self.resume.visible = status.estopped
             self.resume.disabled = not mine
             self.gripper.disabled = not mine
-            for handle in self.fields.values():
+            for handle in (*self.fields.values(), self.apply):
                 handle.disabled = not (mine and state == "idle")
             self.fields["autopilot"].visible = status.can_autopilot
             for button in (self.success, self.failure, self.keep, self.discard):
