@@ -144,6 +144,9 @@ def test_bad_setup_is_refused_with_what_is_allowed(session: RecordSession) -> No
     with pytest.raises(ValueError, match="operator"):
         session.configure("a", operator=" ")
     assert session.status().setup.recordings == "demos"
+    # spaces around a name are not part of it: " demos " is the set this app already holds, not a second lock
+    setup = session.configure("a", recordings=" demos ", task=" pick_place_chip ", operator=" ada ")
+    assert (setup.recordings, setup.task, setup.operator) == ("demos", "pick_place_chip", "ada")
 
 
 def test_the_target_drives_the_sim_arm(session: RecordSession) -> None:

@@ -68,12 +68,15 @@ class Setup:
     sound: bool = True  # a short tone in the page when a recording starts
 
     def __post_init__(self) -> None:
-        check_name(self.recordings, what="recording set")
-        if not self.task.strip():
+        # stored as typed, " demos" would be a second name for the folder "demos" (which this app holds)
+        object.__setattr__(self, "recordings", check_name(self.recordings, what="recording set"))
+        for name in ("task", "instruction", "operator"):
+            object.__setattr__(self, name, str(getattr(self, name)).strip())
+        if not self.task:
             raise ValueError("the task needs a name, e.g. pick_place_chip")
-        if not self.instruction.strip():
+        if not self.instruction:
             raise ValueError("the task needs its language instruction, e.g. 'pick up the chip'")
-        if not self.operator.strip():
+        if not self.operator:
             raise ValueError("enter the operator's name")
         for name in ("countdown_s", "reset_s"):
             if not 0 <= getattr(self, name) <= 60:
