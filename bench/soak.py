@@ -19,7 +19,7 @@ from pathlib import Path
 import psutil
 import tyro
 
-from collect.recorder.recorder import RecorderSettings
+from collect.recorder.recorder import EpisodeResult, RecorderSettings
 from collect.session import SessionPlan, record_episodes
 
 
@@ -60,21 +60,10 @@ def main(args: Args) -> None:
         watcher.join()
         size = sum(r.bytes for r in results)
 
-    per_stream: dict[str, list[int]] = {}
-    for r in results:
-        for s in r.sync.streams:
-            acc = per_stream.setdefault(s.name, [0, 0, 0])
-            acc[0] += s.count
-            acc[1] += s.dropped
-            acc[2] += s.recorder_dropped
-    print(f"{'stream':<10}{'samples':>10}{'device drops':>14}{'recorder drops':>16}")
-    for name, (count, dev, rec) in per_stream.items():
-        print(f"{name:<10}{count:>10}{dev:>14}{rec:>16}")
-    recorder_drops = sum(v[2] for v in per_stream.values())
+    print_drops(results)
     rss = [s[1] for s in samples]
     minute = max(1, min(60, len(samples) // 4))
     early, late = rss[minute : 2 * minute], rss[-minute:]
-    print(f"dropped frames caused by the recorder: {recorder_drops} (target 0)")
     early_mib = sorted(early)[len(early) // 2] / 2**20
     late_mib = sorted(late)[len(late) // 2] / 2**20
     print(
@@ -89,6 +78,23 @@ def main(args: Args) -> None:
         f"written: {size / 2**20:.0f} MiB ({size / 2**20 / (wall / 60):.0f} MiB/min); "
         f"stop -> ready median {sorted(r.stop_to_ready_s for r in results)[len(results) // 2] * 1e3:.0f} ms"
     )
+
+
+def print_drops(results: list[EpisodeResult]) -> int:
+    """Print samples and drops per stream, by cause, summed over the episodes; return the recorder's drops."""
+    per_stream: dict[str, list[int]] = {}
+    for r in results:
+        for s in r.sync.streams:
+            acc = per_stream.setdefault(s.name, [0, 0, 0])
+            acc[0] += s.count
+            acc[1] += s.dropped
+            acc[2] += s.recorder_dropped
+    print(f"{'stream':<10}{'samples':>10}{'device drops':>14}{'recorder drops':>16}")
+    for name, (count, dev, rec) in per_stream.items():
+        print(f"{name:<10}{count:>10}{dev:>14}{rec:>16}")
+    recorder_drops = sum(v[2] for v in per_stream.values())
+    print(f"dropped frames caused by the recorder: {recorder_drops} (target 0)")
+    return recorder_drops
 
 
 if __name__ == "__main__":

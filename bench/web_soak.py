@@ -34,6 +34,7 @@ import tyro
 from playwright.sync_api import Error as PlaywrightError
 from playwright.sync_api import expect
 
+from bench.soak import print_drops
 from bench.web_app import COUNT_FRAMES
 from collect.recorder.recorder import EpisodeResult, RecorderSettings
 from tests.browser import button, chromium, open_app
@@ -194,17 +195,7 @@ def report(args: Args, episodes: list[Episode], totals: Totals, into: Watch) -> 
         f"the simulator's verdict (autopilot {'on' if args.autopilot else 'off'}): success in {sim_ok}/{len(episodes)}"
     )
 
-    per_stream: dict[str, list[int]] = {}
-    for e in episodes:
-        for s in e.result.sync.streams:
-            acc = per_stream.setdefault(s.name, [0, 0, 0])
-            acc[0] += s.count
-            acc[1] += s.dropped
-            acc[2] += s.recorder_dropped
-    print(f"{'stream':<10}{'samples':>10}{'device drops':>14}{'recorder drops':>16}")
-    for name, (count, dev, rec) in per_stream.items():
-        print(f"{name:<10}{count:>10}{dev:>14}{rec:>16}")
-    print(f"dropped frames caused by the recorder: {sum(v[2] for v in per_stream.values())} (target 0)")
+    print_drops([e.result for e in episodes])
     ended_badly = [
         f"{e.result.path.name}: {e.result.outcome.stop_reason} {e.result.outcome.notes}".strip()
         for e in episodes
