@@ -20,6 +20,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import pytest
 from mcap.reader import make_reader
@@ -38,7 +39,7 @@ from tests.policies import Still
 from tests.waiting import wait_for
 from web.evaluate import EVAL_SET, Evaluation, TrialRun
 from web.paths import DataRoot
-from web.record import NotAllowed, RecordSession, Setup, app_rig
+from web.record import NotAllowed, RecordSession, Review, Setup, app_rig
 from web.train import TrainJobs
 
 SETTINGS = RecorderSettings(min_free_bytes=1 << 20, planned_margin=0, reserve_bytes=1 << 20)
@@ -141,6 +142,26 @@ def _twin(path: Path) -> Path:
     return twin
 
 
+def _keep_recovered(
+    session: RecordSession, review: Review, path: Path, recorded: float, note: str
+) -> dict[str, Any]:
+    """The recovered episode under review holds all but at most the last second before the kill (the killed
+    child had printed `recorded` seconds just before); the operator labels and keeps it like any other, and
+    Start waits until then. Returns its sidecar."""
+    assert review.stop_reason == "interrupted" and "recovered after the recorder was killed" in review.notes
+    assert recorded - 1.0 <= review.duration_s <= recorded + 1.0, (recorded, review.duration_s)
+    assert is_complete(path) and review.counts["front"] >= 2 * 30 and review.counts["arm"] >= 2 * 100
+    session.claim("a")
+    with pytest.raises(NotAllowed, match="review"):
+        session.start("a")
+    session.label("a", True, note)
+    assert session.keep("a") == path
+    sidecar = read_sidecar(path)
+    assert sidecar is not None and sidecar["status"] == "recovered"
+    assert sidecar["outcome"]["success"] is True and note in sidecar["outcome"]["notes"]
+    return sidecar
+
+
 def test_the_app_killed_mid_episode_recovers_it_on_restart_and_offers_it_for_review(tmp_path: Path) -> None:
     data = tmp_path / "data"
     name, recorded = _killed_while_recording(CHILD, data)
@@ -157,28 +178,11 @@ def test_the_app_killed_mid_episode_recovers_it_on_restart_and_offers_it_for_rev
             name in status.message and "recovered" in status.message and "keep or discard" in status.message
         )
         assert "1 more after it" in status.message
-        assert (
-            review.stop_reason == "interrupted" and "recovered after the recorder was killed" in review.notes
-        )
-        # all but at most the last second: the killed child had printed `recorded` seconds just before
-        assert recorded - 1.0 <= review.duration_s <= recorded + 1.0, (recorded, review.duration_s)
-        assert is_complete(path)
         episode = read_episode(path)
         assert episode.recovered is None  # complete as it is now: the converter needs no repair
-        assert review.counts["front"] == len(episode.streams["front"].capture_ns) >= 2 * 30
-        assert review.counts["arm"] >= 2 * 100
+        assert review.counts["front"] == len(episode.streams["front"].capture_ns)
         # the operator labels and keeps it like any other episode; then the session records as before
-        session.claim("a")
-        with pytest.raises(NotAllowed, match="review"):
-            session.start("a")
-        session.label("a", True, "grasped before the crash")
-        assert session.keep("a") == path
-        sidecar = read_sidecar(path)
-        assert sidecar is not None and sidecar["status"] == "recovered"
-        assert (
-            sidecar["outcome"]["success"] is True
-            and "grasped before the crash" in sidecar["outcome"]["notes"]
-        )
+        _keep_recovered(session, review, path, recorded, "grasped before the crash")
         status = session.status()
         assert status.state == "review" and status.review is not None and status.review.path == twin
         assert f"kept {path.name}; recovered {twin.name}" in status.message
@@ -198,12 +202,10 @@ import sys, time
 from pathlib import Path
 from collect.eval.protocol import EVAL_SEED
 from collect.eval.rollout import Pilot
-from collect.eval.rollout import Pilot
 from collect.session import wait_until_live
 from tests.policies import Still
 from tests.test_web_faults import SETTINGS, SETUP, small_rig
 from web.evaluate import EVAL_SET, TrialRun
-from web.evaluate import EVAL_SET, Evaluation, TrialRun
 from web.paths import DataRoot
 from web.record import RecordSession
 
@@ -249,27 +251,11 @@ def test_the_app_killed_mid_trial_offers_the_recovered_trial_for_review_and_scor
             # the trial it was, from its sidecar: the Evaluate view shows it as this checkpoint's trial 3
             assert trial is not None and (trial.checkpoint, trial.label) == ("fake/step_000003", "still")
             assert (trial.number, trial.seed) == (2, EVAL_SEED + 2) and "killed" in trial.ended
-            assert (
-                review.stop_reason == "interrupted"
-                and "recovered after the recorder was killed" in review.notes
-            )
-            # all but at most the last second: the killed child had printed `recorded` seconds just before
-            assert recorded - 1.0 <= review.duration_s <= recorded + 1.0, (recorded, review.duration_s)
-            assert is_complete(path) and review.counts["front"] >= 2 * 30 and review.counts["arm"] >= 2 * 100
             assert "pending 2" in evaluation.scores().table  # both unlabelled until they are reviewed
-
-            session.claim("a")
-            with pytest.raises(NotAllowed, match="review"):
-                session.start("a")
-            session.label("a", True, "placed before the crash")
-            assert session.keep("a") == path
-            sidecar = read_sidecar(path)
-            assert sidecar is not None and sidecar["status"] == "recovered"
+            sidecar = _keep_recovered(session, review, path, recorded, "placed before the crash")
             extra = sidecar["episode"]["extra"]
             assert extra["kind"] == "eval" and extra["checkpoint"] == "fake/step_000003"
             assert (extra["trial"], extra["seed"], extra["label"]) == ("2", str(EVAL_SEED + 2), "still")
-            assert sidecar["outcome"]["success"] is True
-            assert "placed before the crash" in sidecar["outcome"]["notes"]
             # counted like any trial: in the results table and in results.md, rebuilt when it was kept
             assert (
                 "1/1" in evaluation.scores().table and "fake/step_000003 (still)" in evaluation.scores().table
