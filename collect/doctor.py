@@ -338,11 +338,7 @@ def measure_rates(report: Report, devices: dict[str, Device], seconds: float, *,
     with contextlib.ExitStack() as stack:
         opened = {}
         for role, device in streaming.items():
-            try:
-                device.open()
-            except Exception as e:
-                message = str(e) if isinstance(e, DeviceError) else f"{device.name} failed to open: {e!r}"
-                report.add("rates", "fail" if named else "warn", f"{role}: {message}")
+            if not _opens(device, role, report, "rates", named=named):
                 continue
             stack.callback(device.close)
             opened[role] = device
@@ -380,13 +376,7 @@ def check_inputs(report: Report, devices: dict[str, Device], *, named: bool) -> 
     """Open and close every device that does not stream (the teleop input: a SpaceMouse must be found and
     readable); those that stream are opened by `measure_rates`."""
     for role, device in devices.items():
-        if hasattr(device, "read"):
-            continue
-        try:
-            device.open()
-        except Exception as e:
-            message = str(e) if isinstance(e, DeviceError) else f"{device.name} failed to open: {e!r}"
-            report.add("inputs", "fail" if named else "warn", f"{role}: {message}")
+        if hasattr(device, "read") or not _opens(device, role, report, "inputs", named=named):
             continue
         with contextlib.suppress(Exception):
             device.close()
@@ -429,3 +419,14 @@ def run_doctor(
         else:
             report.add("rates", "info", "no device to measure")
     return report
+
+
+def _opens(device: Any, role: str, report: Report, section: str, *, named: bool) -> bool:
+    """Open `device`; if it fails, say why under `section` (a FAIL when the rig file named the device)."""
+    try:
+        device.open()
+    except Exception as e:
+        message = str(e) if isinstance(e, DeviceError) else f"{device.name} failed to open: {e!r}"
+        report.add(section, "fail" if named else "warn", f"{role}: {message}")
+        return False
+    return True
