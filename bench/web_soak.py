@@ -306,6 +306,10 @@ def main(args: Args) -> None:
                 connects=len(connects),
             )
             report(args, episodes, totals, into)
+            for role, device in app.session.rig.devices.items():  # the cause of the device drops above
+                if hasattr(device, "frame_counts"):  # a simulated camera or GelSight
+                    counts = ", ".join(f"{v} {k}" for k, v in device.frame_counts().items())
+                    print(f"sim {role:8s} since the app started: {counts} (the host was too busy)")
             print(
                 f"app process CPU (sim rig, recorder, live feed, server): {cpu / wall:.2f} cores over {wall:.0f} s"
             )

@@ -1,11 +1,14 @@
 """The simulated world and scripted operator: a full pick and place, contact only while gripping, and a
 fragile chip that a hard grasp crushes and a light one drops."""
 
+import time
+
 import numpy as np
 import pytest
 
 from collect.config import ScriptedTeleopConfig
 from collect.geometry import rot_z
+from collect.sim.devices import SimCamera
 from collect.sim.state import GRIPPER_MM_PER_UNIT, GRIPPER_OPEN, WorldSnapshot
 from collect.sim.tactile import GelSightRenderer
 from collect.sim.teleop import GRASP_Z, TOOL_DOWN, simulate
@@ -119,6 +122,24 @@ def test_a_resume_while_a_stop_is_under_way_waits_for_it_so_the_rig_and_arm_agre
     stopping.join(5)
     resuming.join(5)
     assert rig.teleop_enabled.is_set() and not world.halted  # resumed last, and the arm agrees
+
+
+def test_frames_a_busy_host_could_not_render_are_counted_and_said_apart_from_injected_drops() -> None:
+    from collect.rig import Rig
+
+    rig = Rig()
+    camera = rig.devices["front"]
+    assert isinstance(camera, SimCamera)
+    camera.open()
+    try:
+        first = [camera.read().stamp.seq for _ in range(3)]
+        time.sleep(0.5)  # the reader is starved: ~15 of the camera's 30 Hz deadlines pass with nothing drawn
+        after = camera.read().stamp.seq
+    finally:
+        camera.close()
+    assert after - first[-1] >= 12  # the gap shows in the frame counter, as a dropped frame does
+    (note,) = camera.notes()
+    assert "were never rendered: this computer was too busy to draw them at 30 Hz" in note
 
 
 # ---- the fragile chip -------------------------------------------------------------------------------------

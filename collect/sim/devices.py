@@ -76,6 +76,9 @@ class _SensorClock:
         self._offset_ns = clock_offset_ms * 1e6
         self._t0 = now_ns()
         self._seq = 0
+        self.frames = 0  # frames delivered
+        self.injected = 0  # frames dropped on purpose (drop_probability), as a real sensor occasionally does
+        self.late = 0  # frames never made because this host was too busy to render them in time
         # the driver knows the nominal transport latency (as RealSense's global-time mapping does), so the
         # mapped capture time is biased only by how much faster than nominal the fastest frame travelled
         self._mapper = ClockMapper(min_latency_ns=int(self._latency_ns))
@@ -86,9 +89,13 @@ class _SensorClock:
         while True:
             capture = self._ticker.next_deadline_ns() + int(self._rng.normal(0.0, self._jitter_ns))
             self._seq += 1 + self._ticker.missed
+            if self.frames:  # deadlines before the first read passed while the rig was still opening
+                self.late += self._ticker.missed
             self._ticker.missed = 0
             if self._rng.random() >= self._drop:
                 break
+            self.injected += 1
+        self.frames += 1
         if not sleep_until_ns(capture, self.stop):
             raise DeviceError("device closed while waiting for a frame")
         return capture, self._seq
@@ -171,6 +178,26 @@ class _SimSensor(_SimDevice):
         if self._clock is not None:
             self._clock.stop.set()
         super().close()
+
+    def frame_counts(self) -> dict[str, int]:
+        """Since it was opened: frames delivered, dropped on purpose, and never rendered (the host was late)."""
+        clock = self._clock
+        if clock is None:
+            return {"delivered": 0, "dropped on purpose": 0, "never rendered": 0}
+        return {"delivered": clock.frames, "dropped on purpose": clock.injected, "never rendered": clock.late}
+
+    def notes(self) -> list[str]:
+        """`collect.devices.Noted`: frames the simulator could not render in time (over 1% of them) are this
+        computer's doing, not the recorder's: say so, so that they are not taken for a software fault."""
+        clock = self._clock
+        if clock is None or clock.late <= 0.01 * (clock.frames + clock.late + clock.injected):
+            return []
+        total = clock.frames + clock.late + clock.injected
+        return [
+            f"{self.name}: {clock.late} of {total} frames ({100 * clock.late / total:.1f}%) were never rendered: "
+            f"this computer was too busy to draw them at {self.config.rate_hz:g} Hz (a browser rendering in "
+            "software, or a training run, on the same cores)"
+        ]
 
     def read(self, timeout_s: float = 1.0) -> Frame:
         self._check_open()
