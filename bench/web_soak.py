@@ -199,7 +199,7 @@ def report(args: Args, episodes: list[Episode], totals: Totals, into: Watch) -> 
     ended_badly = [
         f"{e.result.path.name}: {e.result.outcome.stop_reason} {e.result.outcome.notes}".strip()
         for e in episodes
-        if e.result.outcome.stop_reason != "completed" or e.result.outcome.notes
+        if e.result.outcome.stop_reason != "completed"  # notes alone (what a device noted) are no error
     ]
     print(f"episodes that ended with an error: {len(ended_badly)}" + "".join(f"\n  {x}" for x in ended_badly))
     print(

@@ -194,7 +194,8 @@ class _SimSensor(_SimDevice):
             return []
         total = clock.frames + clock.late + clock.injected
         return [
-            f"{self.name}: {clock.late} of {total} frames ({100 * clock.late / total:.1f}%) were never rendered: "
+            f"{self.name}: since it was opened, {clock.late} of {total} frames ({100 * clock.late / total:.1f}%) "
+            "were never rendered: "
             f"this computer was too busy to draw them at {self.config.rate_hz:g} Hz (a browser rendering in "
             "software, or a training run, on the same cores)"
         ]
