@@ -139,7 +139,9 @@ def test_frames_a_busy_host_could_not_render_are_counted_and_said_apart_from_inj
         camera.close()
     assert after - first[-1] >= 12  # the gap shows in the frame counter, as a dropped frame does
     (note,) = camera.notes()
-    assert "were never rendered: this computer was too busy to draw them at 30 Hz" in note
+    assert "were never rendered: this computer is too busy to draw them at 30 Hz" in note
+    counts = camera.frame_counts()
+    assert counts["never rendered"] >= 12 and counts["delivered"] == 4
 
 
 # ---- the fragile chip -------------------------------------------------------------------------------------

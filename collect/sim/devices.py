@@ -192,12 +192,10 @@ class _SimSensor(_SimDevice):
         clock = self._clock
         if clock is None or clock.late <= 0.01 * (clock.frames + clock.late + clock.injected):
             return []
-        total = clock.frames + clock.late + clock.injected
+        # the same words while it lasts (the page redraws a note that changes; `frame_counts` has the figures)
         return [
-            f"{self.name}: since it was opened, {clock.late} of {total} frames ({100 * clock.late / total:.1f}%) "
-            "were never rendered: "
-            f"this computer was too busy to draw them at {self.config.rate_hz:g} Hz (a browser rendering in "
-            "software, or a training run, on the same cores)"
+            f"{self.name}: over 1% of its frames were never rendered: this computer is too busy to draw them at "
+            f"{self.config.rate_hz:g} Hz (a browser rendering in software, or a training run, on the same cores)"
         ]
 
     def read(self, timeout_s: float = 1.0) -> Frame:
