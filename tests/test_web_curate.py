@@ -266,7 +266,8 @@ def test_a_lock_taken_during_the_conversion_fails_the_job_clearly(
 
 
 def test_cancel_a_conversion(session: Curation, data: DataRoot, names: list[str]) -> None:
-    job = session.start_conversion("sim", [names[1]], "cancelled", options=FAST)
+    # all three recordings, one worker: a quiet machine converted a single 2 s one before the cancel landed
+    job = session.start_conversion("sim", names, "cancelled", options=FAST)
     while session.conversion(job)["state"] == "starting":
         time.sleep(0.05)
     assert session.cancel_conversion(job)
