@@ -7,6 +7,7 @@ cost seconds each); tests that edit take copies of the recording set or the data
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import shutil
 import signal
@@ -26,6 +27,7 @@ from collect.session import SessionPlan, record_episodes
 from dataset import curation
 from dataset.convert import ConvertOptions, read_index
 from dataset.lerobot_writer import DatasetLockedError
+from tests.waiting import wait_for
 from web import curate
 from web.curate import Curation
 from web.curate_worker import WorkerError
@@ -265,17 +267,27 @@ def test_a_lock_taken_during_the_conversion_fails_the_job_clearly(
     assert session.episodes("datasets", "chip") == before  # unchanged
 
 
-def test_cancel_a_conversion(session: Curation, data: DataRoot, names: list[str]) -> None:
-    # all three recordings, one worker: a quiet machine converted a single 2 s one before the cancel landed
-    job = session.start_conversion("sim", names, "cancelled", options=FAST)
-    while session.conversion(job)["state"] == "starting":
-        time.sleep(0.05)
-    assert session.cancel_conversion(job)
-    final = session.wait_conversion(job, timeout_s=120)
-    assert final["state"] == "cancelled", final
-    assert not data.resolve("datasets", "cancelled").exists()
-    assert not session.cancel_conversion(job)  # already over
-    assert not any(s["name"] == "cancelled" for s in session.sources())
+def test_cancel_a_conversion(data: DataRoot, names: list[str]) -> None:
+    # the conversion is held after its first recording until the gate opens: the cancel lands midway on any
+    # machine, however fast or loaded (it used to race the conversion, which sometimes finished first)
+    gate = multiprocessing.get_context("spawn").Event()
+    with Curation(data, conversion_gate=gate) as session:
+        try:
+            job = session.start_conversion("sim", names, "cancelled", options=FAST)
+            wait_for(lambda: session.conversion(job)["done"] == 1, 240.0)
+            held = session.conversion(job)
+            assert (held["state"], held["done"], held["total"]) == ("running", 1, 3), held
+            assert session.cancel_conversion(job)
+            final = session.wait_conversion(
+                job, timeout_s=120
+            )  # the gate stays shut: only the cancel ends it
+        finally:
+            gate.set()  # a cancel that failed must not leave the conversion waiting for ever
+        assert final["state"] == "cancelled", final
+        assert final["error"].startswith("cancelled: the dataset at"), final  # convert rolled back
+        assert not data.resolve("datasets", "cancelled").exists()
+        assert not session.cancel_conversion(job)  # already over
+        assert not any(s["name"] == "cancelled" for s in session.sources())
 
 
 # ---- a dataset ---------------------------------------------------------------------------------------
@@ -390,8 +402,7 @@ def test_the_worker_is_restarted_after_it_dies(session: Curation, converted: dic
     assert worker.call("pid") != first  # a fresh worker, whether or not the death was noticed before
     second = worker.call("pid")
     os.kill(second, signal.SIGKILL)
-    while worker.pid is not None:  # the kill has landed
-        time.sleep(0.05)
+    wait_for(lambda: worker.pid is None, 60.0)  # the kill has landed
     assert worker.call("pid") not in (first, second)
     with pytest.raises(WorkerError, match="KeyError"):
         worker.call("no-such-task")

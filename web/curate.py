@@ -31,6 +31,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterator, Sequence
+from multiprocessing.synchronize import Event
 from pathlib import Path
 from typing import Any, Literal, TypedDict
 
@@ -87,10 +88,13 @@ class Curation:
         thumbnail_cache: int = 2048,
         frame_timeout_s: float = 60.0,
         edit_timeout_s: float = 3600.0,
+        conversion_gate: Event | None = None,
     ) -> None:
         """`thumbnail_cache`: JPEGs kept in memory; the timeouts bound a worker request (a worker that takes
-        longer is stopped and restarted)."""
+        longer is stopped and restarted). `conversion_gate` is for tests: a "spawn"-context event that every
+        conversion waits for after each recording, so a test can act on a conversion known to be midway."""
         self.data = data
+        self._conversion_gate = conversion_gate
         self._worker = Worker()
         self._frame_timeout_s, self._edit_timeout_s = frame_timeout_s, edit_timeout_s
         self._lock = threading.Lock()  # guards the dictionaries below, never held across slow work
@@ -425,6 +429,7 @@ class Curation:
                 root=root,
                 sources=sources,
                 options=options or ConvertOptions(),
+                gate=self._conversion_gate,
             )
             self._jobs[job.id] = job
             job.start()

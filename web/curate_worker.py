@@ -24,6 +24,7 @@ import traceback
 from collections.abc import Callable
 from multiprocessing.connection import Connection
 from multiprocessing.process import BaseProcess
+from multiprocessing.synchronize import Event
 from pathlib import Path
 from typing import Any, Literal
 
@@ -243,18 +244,24 @@ class Worker:
 # ---- conversions ------------------------------------------------------------------------------------------
 
 
-def _convert(conn: Connection, sources: list[str], root: str, options: ConvertOptions) -> None:
-    """A conversion process: progress messages, then one final message (done, cancelled or error)."""
+def _convert(
+    conn: Connection, sources: list[str], root: str, options: ConvertOptions, gate: Event | None = None
+) -> None:
+    """A conversion process: progress messages, then one final message (done, cancelled or error).
+
+    `gate` (tests only) holds the conversion after each recording until it is set: a test cancels it there,
+    midway through by construction, instead of racing the conversion's speed."""
+
+    def progress(name: str, done: int, total: int) -> None:
+        conn.send(("progress", name, done, total))
+        if gate is not None:
+            gate.wait()  # SIGINT (a cancel) interrupts the wait as it would the work
+
     try:
         from dataset.convert import convert
 
         conn.send(("started", len(sources)))
-        report = convert(
-            [Path(s) for s in sources],
-            Path(root),
-            options,
-            progress=lambda name, done, total: conn.send(("progress", name, done, total)),
-        )
+        report = convert([Path(s) for s in sources], Path(root), options, progress=progress)
         conn.send(
             (
                 "done",
@@ -297,11 +304,13 @@ class ConversionJob:
         root: Path,
         sources: list[Path],
         options: ConvertOptions,
+        gate: Event | None = None,
     ) -> None:
+        """`gate` (tests only, from a "spawn" context): the conversion waits for it after each recording."""
         self.id = job_id
         self.recording_set, self.dataset, self.root = recording_set, dataset, root
         self.files = [s.name for s in sources]
-        self._sources, self._options = sources, options
+        self._sources, self._options, self._gate = sources, options, gate
         self._lock = threading.Lock()
         self._state: JobState = "starting"
         self._done, self._total, self._current = 0, len(sources), ""
@@ -319,7 +328,7 @@ class ConversionJob:
         # not a daemon: convert runs a process pool of its own, which daemons may not have
         process = _SPAWN.Process(
             target=_convert,
-            args=(theirs, [str(s) for s in self._sources], str(self.root), self._options),
+            args=(theirs, [str(s) for s in self._sources], str(self.root), self._options, self._gate),
             name=f"vtam-convert-{self.id}",
         )
         process.start()
