@@ -332,6 +332,9 @@ def test_bad_inputs_name_the_problem_and_change_nothing(
 
 
 def test_a_conversion_and_a_curation_exclude_each_other(dataset: Path) -> None:
+    # the records as recorded: their notes may carry what the rig noted (a sim camera on a busy host says so),
+    # which is not this test's to decide; the test decides only that the refused edits left them as they were
+    before = read_index(dataset)
     with DatasetWriter(dataset, features()):
         for edit in (
             lambda: curation.relabel(dataset, 0, True),
@@ -342,7 +345,7 @@ def test_a_conversion_and_a_curation_exclude_each_other(dataset: Path) -> None:
                 edit()
     with curation.dataset_lock(dataset), pytest.raises(DatasetLockedError, match="another conversion"):
         DatasetWriter(dataset, features()).open()
-    assert read_index(dataset)[0]["notes"] == ""
+    assert read_index(dataset) == before  # no edit went through: labels, notes and episodes as they were
 
 
 # ---- a folder of recordings ----------------------------------------------------------------------------
