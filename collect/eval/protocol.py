@@ -243,7 +243,7 @@ def _trial(
     rig_config: RigConfig,
 ) -> TrialResult:
     control.next_trial()
-    rig.start_episode(trial, seed=seed)  # the sim places a new scene from the seed and sends the arm home
+    rig.start_episode(trial, seed=seed, task=task.name)  # the sim places the task's scene, the arm goes home
     if rig.stopped:
         rig.resume()
     pilot.reset()
@@ -326,19 +326,27 @@ def trial_extra(
 
 
 def trial_notes(stats: PilotStats, limited: int, verdict: str | None, *, sim: bool) -> str:
-    """The line every trial's outcome notes end with: the policy's figures and the sim's verdict."""
-    summary = f"[eval] {stats.summary()}; {limited} actions limited by the arm's safety limits"
+    """The line every trial's outcome notes end with: the policy's figures (the held share among them), how
+    many of its actions the arm's limits changed, and the sim's verdict."""
+    summary = f"[eval] {stats.summary()}; {limited}/{stats.ticks} actions limited by the arm's safety limits"
     return summary + (f"; sim: {verdict or 'not placed in time'}" if sim else "")
 
 
 class LimitCounter:
-    """Counts the policy's actions that the arm driver changed before sending (a safety limit engaged)."""
+    """Counts the policy's actions that the arm driver changed before sending (a safety limit engaged), each
+    once, on the tick that sent it. A held tick is no action: it repeats the last target, which the step limit
+    cuts again every tick while the arm is still short of it (counting those gave more limited than sent)."""
 
     def __init__(self) -> None:
         self.count = 0
 
     def __call__(self, stream: str, sample: Sample) -> None:
-        if isinstance(sample, TeleopCommand) and sample.source == "policy" and sample.joints is not None:
+        if (
+            isinstance(sample, TeleopCommand)
+            and sample.source == "policy"
+            and sample.joints is not None
+            and "hold" not in sample.meta
+        ):
             sent = sample.sent_joints
             if sent is None or not np.allclose(sent, sample.joints, atol=1e-6):
                 self.count += 1

@@ -1,16 +1,30 @@
 """Rollout: a trained policy drives the rig, chunk by chunk, through the arm's own safety limits.
 
 `Pilot` takes the teleop input's place in the rig's 30 Hz control loop (`Rig.drive`). Every tick it keeps the
-newest frame of each view the policy looks at and, about once per `replan_s`, hands an observation to a worker
-thread that asks the policy for a chunk (54 absolute joint targets + gripper, 1.8 s at 30 Hz). The control loop
-never waits for the policy: it executes the chunk's action for the current tick, counting from the tick the
-observation was taken (so a chunk that took 300 ms to compute starts 9 actions in), asks early enough that the
-next chunk arrives before this one runs out, and when it runs out anyway the arm holds its last target (sent
-again every tick, marked `hold`, so the recorded actions stay at 30 Hz). A
-policy slower than its own chunk (the tiny preset on a busy CPU) cannot stream: the pilot then switches to
-blocking, holding the arm still while the policy looks and running each chunk from its first action. Each
-action goes to `Arm.command_joints`, which clips to the joint limits, the per-command step and the workspace
-exactly as for teleoperation.
+newest frame of each view the policy looks at, sends the current chunk's action for this tick, and hands an
+observation to a worker thread when the next chunk is due (asynchronous inference, as lerobot's async client
+does): the control loop never waits for the policy. Each action goes to `Arm.command_joints`, which clips to
+the joint limits, the per-command step and the workspace exactly as for teleoperation.
+
+A chunk's actions follow the arm's progress since its observation: when a chunk arrives it takes over at the
+action for the current tick, as many actions in as the arm carried out since the observation was taken (those
+are in the past and skipped). Ticks the arm held do not count, so a chunk asked for while the arm held still
+(the first one, after a pause, while blocking) runs from its first action, and one asked just before the
+current chunk ran out resumes where the arm stopped. A chunk with every action in the past is stale: it is
+dropped and the current chunk goes on. With no action left, the arm holds its last target (sent again every
+tick, marked `hold`, so the recorded actions stay at 30 Hz); those ticks are the trial's held share.
+
+One chunk is computed at a time: the policy is one model on one machine, and a second request at once would
+only slow the first (the policy server also answers one connection's requests in order). The next chunk is
+asked for when the current one has no more actions left than the policy's recent latency (the median over the
+last `LATENCY_WINDOW` chunks, in control ticks, as measured at this control loop) plus a margin, or `replan_s`
+after the current chunk's observation, whichever comes first, and never before the current one has arrived. It
+therefore arrives in time, and the arm never holds, while the latency (with its margin) stays below about half
+the chunk; up to a whole chunk it streams with short holds. While the recent latency exceeds the whole chunk,
+streaming would hold the arm longer than waiting does (a streamed chunk yields half its actions per latency,
+H / 2L of the time moving, against H / (L + H) when the arm waits), so the pilot blocks: it asks only when the
+chunk is done and holds the arm still while the policy looks. Streaming resumes as soon as the recent median
+drops below the chunk again; one slow chunk barely moves the median.
 
 The operator can `pause` (the arm holds, the chunk is dropped; `resume` asks for a fresh one), take over
 (`Rig.drive(None)` hands the arm back to the teleop input) or stop the trial. A policy that fails raises out of
@@ -21,10 +35,11 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
+import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -45,34 +60,58 @@ def observation_state(arm: ArmState, gripper: GripperState | None) -> np.ndarray
     ).astype(np.float32)
 
 
+LATENCY_WINDOW = 5  # chunks whose median latency sets the schedule: one slow chunk moves it little
+LATENCY_MARGIN = 0.25  # ask this share of the latency (and one tick) earlier than the latency alone says
+
+
 @dataclass
 class PilotStats:
     """What a rollout measured: the policy's speed and the control loop's."""
 
-    chunks: int  # chunks received
-    latency_s: list[float]  # per chunk: observation taken -> chunk ready (policy time, queueing included)
-    policy_s: list[float]  # per chunk: what the policy itself reported
-    ticks: int  # control ticks that sent an action
-    held_ticks: int  # ticks that held the last target (waiting for the first chunk, or the chunk ran out)
-    tick_interval_s: list[float]  # between consecutive control ticks
-    blocking: bool = False  # the policy was too slow to stream: the arm held still during each inference
+    chunks: int = 0  # chunks received (stale ones included)
+    latency_s: list[float] = field(default_factory=list)  # per chunk: observation taken -> chunk ready
+    latency_ticks: list[int] = field(default_factory=list)  # per chunk: control ticks from its observation to
+    # the tick that took it over (what the schedule plans with: it includes waiting for the next tick)
+    policy_s: list[float] = field(default_factory=list)  # per chunk: what the policy itself reported
+    ticks: int = 0  # control ticks that sent a chunk's action
+    held_ticks: int = 0  # ticks the arm held its last target waiting for a chunk (paused ticks not counted)
+    tick_interval_s: list[float] = field(default_factory=list)  # between consecutive control ticks
+    blocked_chunks: int = 0  # chunks computed with the arm held still (the policy was slower than its chunk)
+    stale_chunks: int = 0  # chunks that arrived with every action in the past (dropped)
 
     @property
     def control_hz(self) -> float | None:
         """The achieved control rate (from the median tick interval)."""
         return 1.0 / float(np.median(self.tick_interval_s)) if self.tick_interval_s else None
 
+    @property
+    def held_share(self) -> float | None:
+        """The share of the policy's ticks (pauses left out) on which the arm held, waiting for a chunk."""
+        driven = self.ticks + self.held_ticks
+        return self.held_ticks / driven if driven else None
+
+    @property
+    def blocking(self) -> bool:
+        """Whether the policy was, for some chunks, too slow to stream."""
+        return self.blocked_chunks > 0
+
     def summary(self) -> str:
+        share = self.held_share
+        held = f"{self.held_ticks} ticks held" + (f" ({share:.1%})" if share is not None else "")
         if not self.chunks:
-            return f"no chunk received; {self.ticks} actions sent"
+            return f"no chunk received; {self.ticks} actions sent, {held}"
         lat = np.asarray(self.latency_s) * 1e3
+        notes = []
+        if self.blocked_chunks:
+            notes.append(f"{self.blocked_chunks} blocking: the policy was slower than its chunk")
+        if self.stale_chunks:
+            notes.append(f"{self.stale_chunks} stale")
+        mode = f" ({'; '.join(notes)})" if notes else ""
         hz = self.control_hz
-        mode = " (blocking: the policy is slower than its chunk)" if self.blocking else ""
+        control = f"control {hz:.1f} Hz; " if hz is not None else ""
         return (
             f"{self.chunks} chunks{mode}, latency median {np.median(lat):.0f} ms (max {lat.max():.0f} ms); "
-            f"control {hz:.1f} Hz; {self.ticks} actions sent, {self.held_ticks} ticks held"
-            if hz is not None
-            else f"{self.chunks} chunks{mode}"
+            f"{control}{self.ticks} actions sent, {held}"
         )
 
 
@@ -103,6 +142,7 @@ class Pilot:
         self._history_len = spec.memory_frames * spec.memory_stride + 1
         self._lock = threading.Lock()
         self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="policy")
+        self._generation = 0  # a chunk asked for before a reset or pause is dropped when it arrives
         self._reset_locked()
 
     def _reset_locked(self) -> None:
@@ -111,14 +151,16 @@ class Pilot:
         }
         self._tick = 0
         self._chunk: Chunk | None = None
-        self._chunk_tick = 0  # the tick whose observation the chunk answers
-        self._pending: concurrent.futures.Future[tuple[Chunk, int]] | None = None
-        self._pending_tick = 0
-        self._generation = 0  # a chunk asked for before a reset or pause is dropped when it arrives
+        self._step = 0  # the index in the chunk of the action due at this tick
+        self._horizon = self.spec.horizon  # actions per chunk (the last chunk's, once one came)
+        self._pending: concurrent.futures.Future[tuple[Chunk, int, float]] | None = None
+        self._asked_tick = 0  # the tick whose observation the pending request carries
+        self._asked_blocking = False  # the pending request was made with the arm held still for it
+        self._moved = 0  # actions sent since that observation: where the pending chunk takes over
         self._paused = False
         self._held: tuple[np.ndarray, float] | None = None  # the last target sent: joints, gripper opening
         self._last_tick_s: float | None = None
-        self.stats = PilotStats(0, [], [], 0, 0, [])
+        self.stats = PilotStats()
         self.error: str | None = None
 
     # ---- what the operator does (any thread) ---------------------------------------------------------------
@@ -126,9 +168,7 @@ class Pilot:
         """A new trial: forget frames, chunks and figures."""
         with self._lock:
             self._generation += 1
-            generation = self._generation
             self._reset_locked()
-            self._generation = generation
 
     def pause(self) -> None:
         """Hold the arm where it is and drop the chunk; `resume` asks the policy afresh."""
@@ -167,13 +207,15 @@ class Pilot:
             if self._paused:
                 return self._holding(arm, gripper, now_ns, "paused")
             if self._pending is None and self._due():
-                self._ask(arm, gripper)
-                if self.stats.blocking:
+                blocking = self._too_slow_to_stream()
+                if self._ask(arm, gripper, blocking=blocking) and blocking:
                     self._chunk = None  # the arm holds still while the policy looks at it
-            chunk, step = self._chunk, self._tick - self._chunk_tick
+            chunk, step = self._chunk, self._step
             if chunk is None or step >= len(chunk.action):
                 self.stats.held_ticks += 1
                 return self._holding(arm, gripper, now_ns, "waiting")  # until a chunk arrives
+            self._step += 1
+            self._moved += 1
             self.stats.ticks += 1
             action = chunk.action[step]
             self._held = (
@@ -204,20 +246,28 @@ class Pilot:
         )
 
     # ---- inside the control tick (lock held) -------------------------------------------------------------------
+    def _recent_latency_ticks(self) -> float | None:
+        recent = self.stats.latency_ticks[-LATENCY_WINDOW:]
+        return float(np.median(recent)) if recent else None
+
+    def _too_slow_to_stream(self) -> bool:
+        """The policy's recent latency exceeds its whole chunk: the arm would hold longer streaming than waiting."""
+        latency = self._recent_latency_ticks()
+        return latency is not None and latency > self._horizon
+
     def _due(self) -> bool:
-        """Time to ask for the next chunk: none yet, `replan_s` since the last observation, or (streaming) the
-        chunk would run out before a new one can arrive at the policy's recent latency."""
-        if self._chunk is None:
+        """Time to ask for the next chunk: none to run, this one done or `replan_s` old, or (streaming) it
+        would run out before a chunk asked now arrives at the policy's recent latency, with margin."""
+        chunk = self._chunk
+        if chunk is None:
             return True
-        step = self._tick - self._chunk_tick
-        remaining = len(self._chunk.action) - step
-        if step >= self.replan_ticks or remaining <= 0:
+        remaining = len(chunk.action) - self._step
+        if remaining <= 0 or self._step >= self.replan_ticks:
             return True
-        if self.stats.blocking:
+        if self._too_slow_to_stream():
             return False
-        recent = self.stats.latency_s[-5:]
-        latency_ticks = float(np.median(recent)) * self.control_hz if recent else 0.0
-        return remaining <= latency_ticks + 1
+        latency = self._recent_latency_ticks() or 0.0
+        return remaining <= math.ceil(latency * (1 + LATENCY_MARGIN)) + 1
 
     def _remember_frames(self) -> None:
         for view, history in self._history.items():
@@ -234,27 +284,27 @@ class Pilot:
         if error is not None:
             self.error = f"the policy failed: {error}"
             raise RuntimeError(self.error) from error
-        chunk, generation = pending.result()
+        chunk, generation, latency_s = pending.result()
         if generation != self._generation:
             return  # asked before a pause or reset: stale
-        self.stats.chunks += 1
-        if self.stats.blocking:
-            # the arm held still since the observation: the chunk starts at its first action, now
-            self._chunk, self._chunk_tick = chunk, self._tick
-        elif self._tick - self._pending_tick >= len(chunk.action):
-            # the policy took longer than its chunk lasts: it cannot stream, so from now on the arm holds
-            # still during each inference (and the next observation is taken at once)
-            self.stats.blocking = True
-            self._chunk = None
-        else:
-            self._chunk, self._chunk_tick = chunk, self._pending_tick
-        self.stats.policy_s.append(chunk.latency_s)
+        stats = self.stats
+        stats.chunks += 1
+        stats.latency_s.append(latency_s)
+        stats.latency_ticks.append(self._tick - self._asked_tick)
+        stats.policy_s.append(chunk.latency_s)
+        stats.blocked_chunks += self._asked_blocking
+        self._horizon = len(chunk.action)
+        if self._moved >= len(chunk.action):
+            stats.stale_chunks += 1  # the arm has carried out more actions since than the chunk holds
+            return  # the current chunk (or the hold) goes on where it is
+        self._chunk, self._step = chunk, self._moved
 
-    def _ask(self, arm: ArmState, gripper: GripperState | None) -> None:
+    def _ask(self, arm: ArmState, gripper: GripperState | None, *, blocking: bool) -> bool:
+        """Hand the current observation to the policy's worker; False when a view has no frame yet."""
         images = {}
         for view, history in self._history.items():
             if not history:
-                return  # no frame of this view yet: ask at a later tick
+                return False  # no frame of this view yet: ask at a later tick
             frames = list(history)
             # memory frames `stride` ticks apart, oldest first, then the current one; before the trial had
             # that many ticks, the oldest frame stands in (as training clamps windows to the episode start)
@@ -264,11 +314,11 @@ class Pilot:
             ]
             images[view] = np.stack(picks)
         observation = Observation(images=images, state=observation_state(arm, gripper), task=self.task)
-        generation, asked = self._generation, time.perf_counter()
-        self._pending_tick = self._tick
-        self._pending = self._pool.submit(self._predict, observation, generation, asked)
+        self._asked_tick, self._asked_blocking, self._moved = self._tick, blocking, 0
+        self._pending = self._pool.submit(self._predict, observation, self._generation, time.perf_counter())
+        return True
 
-    def _predict(self, observation: Observation, generation: int, asked: float) -> tuple[Chunk, int]:
+    def _predict(self, observation: Observation, generation: int, asked: float) -> tuple[Chunk, int, float]:
         chunk = self.policy.predict(observation)
         if chunk.action.ndim != 2 or chunk.action.shape[1] != 7:
             raise ValueError(
@@ -277,5 +327,4 @@ class Pilot:
             )
         if not np.isfinite(chunk.action).all():
             raise ValueError("the policy returned non-finite actions")
-        self.stats.latency_s.append(time.perf_counter() - asked)
-        return chunk, generation
+        return chunk, generation, time.perf_counter() - asked
