@@ -23,7 +23,9 @@ from dataset.convert import ConvertOptions, convert, read_index
 from dataset.episode import read_episode
 from dataset.lerobot_writer import DatasetLockedError, DatasetWriter, features
 
-FAST = ConvertOptions(workers=1, on_gap="drop-span", min_span_s=0.5)
+# these tests curate, they do not align: a tolerance of half a recording bridges any gap a busy host leaves in
+# the sim's streams (hundreds of ms on a loaded 2-core machine), so each recording is one dataset episode
+FAST = ConvertOptions(workers=1, on_gap="drop-span", min_span_s=0.5, tolerance_ms=1000.0)
 
 
 @pytest.fixture(scope="module")
