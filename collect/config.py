@@ -138,7 +138,16 @@ class ScriptedTeleopConfig:
 
     type: ClassVar[str] = "scripted"
     speed_m_s: float = 0.12  # TCP cruise speed
-    grasp_squeeze: float = 40.0  # gripper units commanded past first contact (presses the gel ~1 mm)
+    grasp_squeeze: float = 40.0  # gripper units commanded past the chip's visible width (presses the gel ~1 mm)
+    # a fixed gripper target to close to on any chip, touch unused (the fragile variant's vision-only bound);
+    # None: the task's own grasp (the squeeze above on the easy chip, by feel on the fragile one)
+    closure: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.closure is not None and not 0.0 <= self.closure <= 850.0:
+            raise ConfigError(
+                f"scripted closure {self.closure:g} is outside the gripper's range: 0 (closed) .. 850 (open)"
+            )
 
     def build(self, role: Role, ctx: BuildContext) -> Device:
         from collect.sim.teleop import ScriptedTeleop

@@ -44,7 +44,7 @@ Subscriber = Callable[[str, Sample], None]
 class EpisodeAware(Protocol):
     """Devices that prepare for a new episode (the sim's scripted operator resets the scene)."""
 
-    def on_episode_start(self, index: int, seed: int) -> None: ...
+    def on_episode_start(self, index: int, seed: int, task: str) -> None: ...
 
 
 @runtime_checkable
@@ -174,11 +174,12 @@ class Rig:
             subscriber(stream, sample)
 
     # ---- control ------------------------------------------------------------------------------------------
-    def start_episode(self, index: int, *, seed: int) -> None:
-        """Let every device that cares prepare for episode `index` (e.g. the sim resets its scene)."""
+    def start_episode(self, index: int, *, seed: int, task: str) -> None:
+        """Let every device that cares prepare for episode `index` of `task` (e.g. the sim places a new scene of
+        that task from `seed`)."""
         for device in self.devices.values():
             if isinstance(device, EpisodeAware):
-                device.on_episode_start(index, seed)
+                device.on_episode_start(index, seed, task)
 
     def emergency_stop(self) -> None:
         """Stop the arm now and stop streaming teleop commands to it."""

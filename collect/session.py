@@ -10,7 +10,7 @@ import contextlib
 import getpass
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol, runtime_checkable
@@ -38,6 +38,42 @@ class GroundTruth(Protocol):
     """A device that knows whether the task succeeded (the simulator does; a real rig asks the operator)."""
 
     def succeeded(self) -> bool: ...
+
+
+TASK_DECIDED = ("success", "crushed", "dropped")
+POST_TASK_S = 1.0  # a demo goes on this long after the sim decides the task (the arm moves off), then ends
+
+
+class TaskEnd:
+    """Ends a demonstration `after_s` after a device that knows the truth (the sim) decides the task, so a dataset
+    holds no long idle tails (`vtam record`, the app's Autopilot and the benches share this rule).
+
+    Without such a device (a real rig) it never ends an episode: the operator does.
+    """
+
+    def __init__(self, devices: Iterable[object], *, after_s: float = POST_TASK_S) -> None:
+        judges = [d for d in devices if getattr(d, "can_judge", False) and hasattr(d, "task_outcome")]
+        self._judge = judges[0] if judges else None
+        self.after_s = after_s
+        self.verdict: str | None = None
+        self._since: float | None = None
+
+    def reset(self) -> None:
+        """A new episode: nothing decided yet."""
+        self.verdict, self._since = None, None
+
+    def due(self, now_s: float) -> bool:
+        """Whether the episode should end now (`now_s` on the monotonic clock)."""
+        if self._judge is None:
+            return False
+        if self._since is None:
+            verdict = self._judge.task_outcome()
+            if verdict in TASK_DECIDED:
+                self.verdict, self._since = verdict, now_s
+        return self._since is not None and now_s - self._since >= self.after_s
+
+    def note(self, who: str = "recorder") -> str:
+        return f"[{who}] ended {self.after_s:g} s after the sim decided the task ({self.verdict})"
 
 
 @dataclass
@@ -118,8 +154,9 @@ def _record(
         wait_until_live(rig)
         references = session_references(plan.out, rig, log, calibrate=plan.calibrate_tactile)
         judge = next((d for d in rig.devices.values() if isinstance(d, GroundTruth)), None)
+        task_end = TaskEnd(rig.devices.values())
         for index in range(plan.episodes):
-            rig.start_episode(index, seed=plan.seed * 100_003 + index)
+            rig.start_episode(index, seed=plan.seed * 100_003 + index, task=plan.task)
             path, missing = begin_episode(
                 recorder,
                 rig,
@@ -137,6 +174,7 @@ def _record(
                 _store_tactile_reference(rig, recorder, missing)
             log(f"[{index + 1}/{plan.episodes}] recording {path.name} for {plan.seconds:g} s")
             reason, notes = "completed", ""
+            task_end.reset()
             try:
                 deadline = time.monotonic() + plan.seconds
                 while time.monotonic() < deadline and recorder.failure is None:
@@ -144,6 +182,9 @@ def _record(
                     silent = silent_streams(rig)
                     if silent:  # a device unplugged or stalled: keep what was recorded, marked
                         reason, notes = "device_error", silence_note(rig, silent)
+                        break
+                    if task_end.due(time.monotonic()):
+                        notes = task_end.note()
                         break
             except KeyboardInterrupt:
                 reason = "interrupted"

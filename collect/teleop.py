@@ -139,9 +139,9 @@ class TargetTeleop:
             return None if p is None or r is None else (p.copy(), r.copy(), self._gripper)
 
     # ---- episodes and ground truth (the sim only) -----------------------------------------------------------
-    def on_episode_start(self, index: int, seed: int) -> None:
+    def on_episode_start(self, index: int, seed: int, task: str) -> None:
         if self._scripted is not None:
-            self._scripted.on_episode_start(index, seed)  # the sim resets its scene and sends the arm home
+            self._scripted.on_episode_start(index, seed, task)  # the sim places a new scene, the arm goes home
         with self._lock:
             self._target_p = self._target_r = self._command_p = self._command_r = None
             self._gripper = GRIPPER_RANGE[1]

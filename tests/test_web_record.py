@@ -54,9 +54,10 @@ def test_record_review_keep(session: RecordSession) -> None:
     assert session.claim("tab-a")
     session.start("tab-a")
     assert session.status().state == "recording"
-    time.sleep(1.0)
+    # frames recorded, not time passed: a loaded host renders the sim's cameras below 30 Hz
+    _wait(lambda: session.status().counts.get("front", 0) > 32, 60)
     status = session.status()
-    assert status.episode is not None and status.counts["front"] > 10
+    assert status.episode is not None
     session.stop("tab-a")
     review = session.status().review
     assert session.status().state == "review" and review is not None
@@ -173,11 +174,12 @@ def test_autopilot_records_a_successful_demo(session: RecordSession) -> None:
     session.claim("a")
     session.configure("a", autopilot=True)
     session.start("a")
-    _wait(lambda: session.teleop is not None and session.teleop.phase == "done", 25, tick=session)
-    time.sleep(0.3)  # let the chip settle on the plate
-    session.stop("a")
+    # no Stop needed: an Autopilot demo ends by itself a second after the sim's verdict
+    _wait(lambda: session.status().state == "review", 60, tick=session)
     review = session.status().review
     assert review is not None and review.sim_success is True and review.success is True
+    assert session.last_result is not None
+    assert "ended 1 s after the sim decided the task (success)" in session.last_result.outcome.notes
     with pytest.raises(NotAllowed, match="watching"):
         session.set_target("b", np.zeros(3))
 

@@ -36,7 +36,14 @@ from collect.monitor import RigMonitor, StreamHealth
 from collect.recorder.episode import Outcome, read_sidecar
 from collect.recorder.recorder import EpisodeResult, Recorder, RecorderError, RecorderSettings
 from collect.rig import GripperInput, Rig
-from collect.session import begin_episode, recover_folder, silence_note, silent_streams, with_device_notes
+from collect.session import (
+    TaskEnd,
+    begin_episode,
+    recover_folder,
+    silence_note,
+    silent_streams,
+    with_device_notes,
+)
 from collect.sim.state import WorldSnapshot
 from collect.sim.world import SimWorld
 from collect.tactile_reference import SessionReferences, TactileReference
@@ -180,6 +187,9 @@ class RecordSession:
             self.monitor = RigMonitor(self.rig.streams())
             self.rig.subscribe(self.monitor.add)
             self.rig.subscribe(self.recorder.sink)
+            self._task_end = TaskEnd(
+                self.rig.devices.values()
+            )  # an Autopilot demo ends soon after the verdict
             self._stack.callback(self._release_folder)
             self._stack.callback(self._release_eval_folder)
             self._use_folder(self._setup.recordings)
@@ -257,7 +267,10 @@ class RecordSession:
                 raise NotAllowed("autopilot needs the simulated rig")
             if new.recordings != self._setup.recordings:
                 self._use_folder(new.recordings)
+            task_changed = new.task != self._setup.task
             self._setup = new
+            if task_changed:
+                self._next_scene()  # the sim lays out the new task's chip (its hidden physics) before Start
             self._changed()
             return new
 
@@ -485,6 +498,8 @@ class RecordSession:
                         f"EMERGENCY STOP by the rig: {details or 'see Devices'}. Fix the cause, then release the "
                         "emergency stop; the episode is kept: review it"
                     )
+                elif self._trial is None and self._setup.autopilot and self._task_end.due(now):
+                    self._finish(Outcome(stop_reason="completed", notes=self._task_end.note("app")))
                 elif self.recorder.elapsed_s() >= self._setup.max_seconds:
                     self._finish(Outcome(stop_reason="completed", notes="[app] reached the maximum length"))
             elif self._state == "reset" and now >= self._deadline:
@@ -534,7 +549,7 @@ class RecordSession:
     def _begin(self) -> None:
         setup, trial = self._setup, self._trial
         if trial is not None:  # the trial's own scene (the sim places it from the seed; the arm goes home)
-            self.rig.start_episode(trial.number, seed=trial.seed)
+            self.rig.start_episode(trial.number, seed=trial.seed, task=setup.task)
         assert self._references is not None  # the recording set's, held from __enter__ on
         demo = {"kind": "demo", "index": str(self._episode_index), "seed": str(self._seed())}
         try:
@@ -559,6 +574,7 @@ class RecordSession:
             trial.begin(self.rig)
         elif setup.autopilot and self.teleop is not None:
             self.teleop.set_autopilot(True)
+        self._task_end.reset()
         self._state = "recording"
         self._changed(f"recording {path.name}" + (f": {trial.describe()}" if trial is not None else ""))
 
@@ -615,7 +631,7 @@ class RecordSession:
 
     def _next_scene(self) -> None:
         """The sim lays out the next episode's scene now, so the operator sees it before pressing Start."""
-        self.rig.start_episode(self._episode_index, seed=self._seed())
+        self.rig.start_episode(self._episode_index, seed=self._seed(), task=self._setup.task)
 
     def _use_folder(self, name: str) -> None:
         folder = self.data.resolve("recordings", name)

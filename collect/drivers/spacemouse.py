@@ -424,7 +424,7 @@ class SpaceMouseTeleop:
         with self._lock:
             self._gripper = float(np.clip(value, *GRIPPER_RANGE))
 
-    def on_episode_start(self, index: int, seed: int) -> None:
+    def on_episode_start(self, index: int, seed: int, task: str) -> None:
         self.hold()
         with self._lock:
             self._gripper = None

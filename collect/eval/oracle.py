@@ -124,7 +124,7 @@ class OraclePolicy:
         yaw = float(np.arctan2(chip[1, 0], chip[0, 0]))
         yaw = (yaw + np.pi / 2) % np.pi - np.pi / 2
         rotation = rot_z(yaw) @ TOOL_DOWN
-        width = snap.chip_size[1] * 1e3 / GRIPPER_MM_PER_UNIT
+        width = snap.chip_grip_width_m * 1e3 / GRIPPER_MM_PER_UNIT  # the truth, not what the cameras show
         close_to = max(0.0, width - self.squeeze_units)
         plate = snap.plate_position[:2]
         cxy = chip[:2, 3]

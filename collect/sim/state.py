@@ -43,6 +43,9 @@ class WorldSnapshot:
     contact: TactileContact | None  # None when the tactile finger touches nothing
     chip_crushed: bool = False  # squeezed too hard at some step of this episode: broken for good
     chip_dropped: bool = False  # slipped out of a too-light grip and fell off the plate this episode
+    # ground truth no camera shows: the chip's thickness across the grip (the fragile variant varies it per
+    # scene, collect.sim.tasks); renderers draw `chip_size`, the same for every chip
+    chip_grip_width_m: float = 0.035
 
     @property
     def outcome(self) -> Outcome | None:

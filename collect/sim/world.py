@@ -1,7 +1,9 @@
 """The simulated tabletop: an xArm6 with its gripper, a fragile chip to pick and a plate to place it on.
 
-The chip is fragile and smooth: squeezed more than CRUSH_SQUEEZE_MM past first contact it is crushed, and a grip
-too light for the load it carries (its weight plus its inertia) lets it slip out and fall. `task_outcome()`
+The chip is fragile and smooth: squeezed more than its crush margin past first contact it is crushed, and a grip
+too light for the load it carries (its weight plus its inertia) lets it slip out and fall. How thick it is across
+the grip, its margin and its friction are the scene's hidden `ChipPhysics`, drawn for the episode's task
+(`collect.sim.tasks`: the easy chip is always the same, the fragile one varies). `task_outcome()`
 judges an episode from that ground truth, for the scripted operator and for policy evaluation.
 
 One physics thread steps the world at 100 Hz against absolute deadlines; the simulated devices only read
@@ -26,6 +28,7 @@ from collect.kinematics import (
     tcp_pose,
 )
 from collect.sim.state import GRIPPER_MM_PER_UNIT, GRIPPER_OPEN, Outcome, TactileContact, WorldSnapshot
+from collect.sim.tasks import EASY, ChipPhysics, SimTask
 
 PHYSICS_HZ = 100.0
 CHIP_SIZE = (0.050, 0.035, 0.006)  # m: the chip is gripped across its 35 mm side
@@ -39,14 +42,15 @@ GEL_HEIGHT_M = 0.024
 PRESS_MM_PER_SQUEEZE_MM = 0.25  # gel press depth per mm of gripper closing commanded past first contact
 MAX_PRESS_MM = 1.5
 SHEAR_MM_PER_G = 0.15  # tangential gel displacement per 1 g of load on the chip
-# The chip breaks when the fingers are commanded this far past first contact. The scripted operator squeezes
-# 4 mm (grasp_squeeze 40 units) and a slider grasp a few mm, far below; the app's `G` key closes fully, 35 mm
-# past contact on the 35 mm chip, far above: only a careless grasp crushes it, and any full close does.
-CRUSH_SQUEEZE_MM = 10.0
-# Friction grip: the load (in g, the chip's weight = 1 g at rest) the fingers hold grows with the squeeze,
-# 0.8 mm per g. 4 mm holds 5 g, several times the ~1-2 g a carry at 0.12 m/s puts on it; below 0.8 mm (barely
-# touching) the grip cannot even carry the chip's weight, so it slips out as soon as it is lifted.
-SLIP_MM_PER_G = 0.8
+# The easy chip (collect.sim.tasks.ChipPhysics' defaults) breaks when the fingers are commanded 10 mm past
+# first contact. The scripted operator squeezes 4 mm (grasp_squeeze 40 units) and a slider grasp a few mm, far
+# below; the app's `G` key closes fully, 35 mm past contact on the 35 mm chip, far above: only a careless grasp
+# crushes it, and any full close does. Its friction grip holds a load (in g, the chip's weight = 1 g at rest)
+# growing with the squeeze, 0.8 mm per g: 4 mm holds 5 g, several times the ~1-2 g a carry at 0.12 m/s puts on
+# it; below 0.8 mm (barely touching) it cannot even carry the chip's weight, so it slips out once lifted. The
+# fragile variant draws these per scene (collect.sim.tasks).
+CRUSH_SQUEEZE_MM = ChipPhysics().crush_squeeze_mm
+SLIP_MM_PER_G = ChipPhysics().slip_mm_per_g
 # A chip less than this above where it would rest is still carried by the table (or the plate), so a light
 # touch on a resting chip, or the first millimetres of a lift, never count as a slip.
 LIFT_CLEARANCE_M = 0.002
@@ -67,7 +71,8 @@ class SimWorld:
         self._joints = HOME_JOINTS.copy()
         self._joint_target = HOME_JOINTS.copy()
         self._velocities = np.zeros(6)
-        self._gripper = GRIPPER_OPEN
+        self._gripper = GRIPPER_OPEN  # where the fingers are (they stop on the chip)
+        self._motor = GRIPPER_OPEN  # where the gripper's motor is, and says it is (see ChipPhysics.yields)
         self._gripper_target = GRIPPER_OPEN
         self._chip = np.eye(4)
         self._grasp_offset: np.ndarray | None = None  # chip pose in the TCP frame while held
@@ -78,6 +83,8 @@ class SimWorld:
         self._dropped = False  # the chip slipped out of the fingers and fell off the plate
         self._regrip_blocked = False  # a slipped chip slides along the pads: no hold until the fingers open
         self._halted = False
+        self._task = EASY
+        self._physics = ChipPhysics()  # the scene's hidden chip (collect.sim.tasks)
         self._snapshot: WorldSnapshot
         self.place_scene()
 
@@ -147,20 +154,29 @@ class SimWorld:
     def halted(self) -> bool:
         return self._halted
 
-    def place_scene(self, rng: np.random.Generator | None = None) -> None:
-        """Start a new episode: arm home, gripper open, chip and plate at random places on the table."""
+    @property
+    def task(self) -> SimTask:
+        """The task of the scene in place (its chips' hidden physics)."""
+        return self._task
+
+    def place_scene(self, rng: np.random.Generator | None = None, *, task: SimTask | None = None) -> None:
+        """Start a new episode: arm home, gripper open, chip and plate at random places on the table, and the
+        chip's hidden physics drawn for `task` (default: the task of the scene before)."""
         rng = self._rng if rng is None else rng
+        task = self._task if task is None else task
         while True:
             chip_xy = np.array([rng.uniform(0.30, 0.48), rng.uniform(-0.20, 0.20)])
             plate_xy = np.array([rng.uniform(0.30, 0.50), rng.uniform(-0.25, 0.25)])
             if np.linalg.norm(chip_xy - plate_xy) > 0.18:
                 break
         yaw = rng.uniform(-0.6, 0.6)
+        physics = task.chip(rng)
         with self._lock:
+            self._task, self._physics = task, physics
             self._joints = HOME_JOINTS.copy()
             self._joint_target = HOME_JOINTS.copy()
             self._velocities = np.zeros(6)
-            self._gripper = self._gripper_target = GRIPPER_OPEN
+            self._gripper = self._gripper_target = self._motor = GRIPPER_OPEN
             self._grasp_offset = None
             self._crushed = self._dropped = self._regrip_blocked = False
             self._chip = transform(rot_z(yaw), [chip_xy[0], chip_xy[1], CHIP_SIZE[2] / 2])
@@ -200,6 +216,8 @@ class SimWorld:
             self._regrip_blocked = False  # the fingers open, or the chip is out of their reach
         direction = np.sign(self._gripper_target - self._gripper)
         self._gripper += direction * min(abs(self._gripper_target - self._gripper), self.gripper_speed * dt)
+        travel = self._gripper_target - self._motor
+        self._motor += float(np.sign(travel)) * min(abs(travel), self.gripper_speed * dt)
         if width_units is not None and self._gripper <= width_units and not self._regrip_blocked:
             # the fingers stop on the chip: the commanded squeeze past contact presses the gel
             self._gripper = width_units
@@ -215,15 +233,17 @@ class SimWorld:
         self._chip = tcp @ self._grasp_offset
         width = _or(width_units, self._gripper)
         squeeze_mm = max(0.0, (width - self._gripper_target) * GRIPPER_MM_PER_UNIT)
-        if squeeze_mm > CRUSH_SQUEEZE_MM:
+        if squeeze_mm > self._physics.crush_squeeze_mm:
             self._crushed = True  # for good: it stays crushed (and in the fingers) until the next scene
         # load on the chip, in g: gravity plus its inertia, expressed in the tool frame (x, z span the pad)
         load_tool = tcp[:3, :3].T @ ((np.array([0.0, 0.0, -9.81]) - self._tcp_accel) / 9.81)
-        if self._lifted() and float(np.linalg.norm(load_tool)) > squeeze_mm / SLIP_MM_PER_G:
-            # the grip cannot carry the load: the chip slides out and falls, as if let go
+        if self._lifted() and float(np.linalg.norm(load_tool)) > squeeze_mm / self._physics.slip_mm_per_g:
+            # the grip cannot carry the load: the chip slides out and falls, as if let go; from low enough
+            # (the fragile variant) it lands intact and can be picked again
+            fell_m = float(self._chip[2, 3]) - self._rest_z()
             self._release(tcp)
             self._regrip_blocked = True
-            if not self._on_plate():
+            if not self._on_plate() and fell_m > self._physics.fall_safe_m:
                 self._dropped = True
             return None
         return self._contact(squeeze_mm, load_tool)
@@ -232,12 +252,15 @@ class SimWorld:
         """The chip's extent along the fingers' closing axis if it sits between the pads, else None."""
         local = self._grasp_offset if self._grasp_offset is not None else np.linalg.inv(tcp) @ self._chip
         x, y, z = local[:3, 3]
-        half = np.array(CHIP_SIZE) / 2
+        half = np.array([CHIP_SIZE[0], self._physics.grip_width_m, CHIP_SIZE[2]]) / 2
         closing_axis = local[:3, :3].T @ np.array([0.0, 1.0, 0.0])  # tool y in the chip frame
         extent = float(2 * np.sum(np.abs(closing_axis) * half))
         pad_half_height = 0.012  # the finger pads span ~24 mm along the tool z axis
         opening = self._gripper * GRIPPER_MM_PER_UNIT * 1e-3
-        between = abs(x) < 0.02 and abs(z) < pad_half_height and abs(y) + extent / 2 <= opening / 2 + 0.002
+        chip = self._physics
+        # the pads must span the part that can be pinched (tool z points down: a rim curled up lies higher)
+        pinched = abs(z - chip.rim_rise_m - chip.pinch_z_m) < min(chip.pinch_tol_m, pad_half_height)
+        between = abs(x) < 0.02 and pinched and abs(y) + extent / 2 <= opening / 2 + 0.002
         return extent if between or self._grasp_offset is not None else None
 
     def _release(self, tcp: np.ndarray) -> None:
@@ -265,6 +288,7 @@ class SimWorld:
         shear = (SHEAR_MM_PER_G * float(load_tool[0]), SHEAR_MM_PER_G * float(load_tool[2]))
         assert self._grasp_offset is not None
         cx, _, cz = self._grasp_offset[:3, 3]
+        cz -= self._physics.rim_rise_m  # the pads press where they pinch: a curled rim's edge
         center = (0.5 + float(cx) / GEL_WIDTH_M, 0.5 + float(cz) / GEL_HEIGHT_M)
         return TactileContact(depth_mm=depth, shear_mm=shear, center=center, radius=0.22)
 
@@ -275,10 +299,13 @@ class SimWorld:
             joint_velocities=self._velocities.copy(),
             link_poses=link_poses(self._joints),
             tcp_pose=tcp_pose(self._joints),
-            gripper_position=float(self._gripper),
+            # a yielding chip lets the motor close on into it: the gripper reports (and the cameras show) the
+            # motor's position, so neither a contact nor a chip's width shows anywhere but on the gel
+            gripper_position=float(self._motor if self._physics.yields else self._gripper),
             gripper_target=float(self._gripper_target),
             chip_pose=self._chip.copy(),
             chip_size=self._chip_size(),
+            chip_grip_width_m=self._physics.grip_width_m,
             chip_grasped=self._grasp_offset is not None,
             chip_crushed=self._crushed,
             chip_dropped=self._dropped,
