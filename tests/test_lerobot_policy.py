@@ -252,6 +252,66 @@ def test_a_pilot_drives_the_arm_with_the_lerobot_policys_chunks(act: LeRobotPoli
         assert command.gripper == pytest.approx(float(np.clip(rows[match][0, 6], 0, 1)) * 850.0)
 
 
+def vtam(*args: str) -> subprocess.CompletedProcess[str]:
+    env = {k: v for k, v in os.environ.items() if k != "VTAM_POLICY_TOKEN"}
+    return subprocess.run(
+        [sys.executable, "-m", "vtam", *args], capture_output=True, text=True, timeout=120, env=env
+    )
+
+
+def test_serve_policy_takes_one_policy_and_names_a_wrong_lerobot_folder_before_loading_torch(
+    tmp_path: Path,
+) -> None:
+    neither = vtam("serve-policy")
+    assert (
+        neither.returncode == 2
+        and "--checkpoint RUN" in neither.stderr
+        and "--lerobot-policy" in neither.stderr
+    )
+    both = vtam("serve-policy", "--checkpoint", str(tmp_path), "--lerobot-policy", str(tmp_path))
+    assert both.returncode == 2 and "one of the two" in both.stderr
+    (tmp_path / "run").mkdir()
+    wrong = vtam("serve-policy", "--lerobot-policy", str(tmp_path / "run"))
+    assert wrong.returncode == 2 and "Traceback" not in wrong.stderr, wrong.stderr
+    assert f"error: {tmp_path / 'run'} is not a lerobot policy: no config.json" in wrong.stderr
+
+
+def test_serve_policy_serves_a_lerobot_policy_to_a_remote_client(
+    act: LeRobotPolicy, act_run: Path, tmp_path: Path
+) -> None:
+    from train.policy import RemotePolicy
+
+    log = tmp_path / "stderr.txt"
+    with log.open("w") as stderr:
+        server = subprocess.Popen(
+            [sys.executable, "-m", "vtam", "serve-policy", "--lerobot-policy", str(act_run), "--port", "0"],
+            stdout=subprocess.PIPE,
+            stderr=stderr,
+            text=True,
+            env={k: v for k, v in os.environ.items() if k != "VTAM_POLICY_TOKEN"},
+        )
+    try:
+        assert server.stdout is not None
+        line = (
+            server.stdout.readline()
+        )  # the first line on stdout is the address (lerobot's notes go to stderr)
+        if not line:
+            pytest.fail(f"vtam serve-policy ended (code {server.wait()}): {log.read_text()[-3000:]}")
+        assert line.startswith("serving act:chip_act/000002 at ws://127.0.0.1:"), line
+        remote = RemotePolicy(line.split()[-1])
+        try:
+            assert remote.spec == act.spec
+            obs = observation(act.spec)
+            chunk = remote.predict(obs)
+        finally:
+            remote.close()
+        np.testing.assert_allclose(chunk.action, act.predict(obs).action, rtol=1e-5, atol=1e-6)
+        assert np.isnan(chunk.force).all()  # what the policy does not predict travels as NaN
+    finally:
+        server.terminate()
+        assert server.wait(timeout=60) == 0  # SIGTERM ends it cleanly
+
+
 # ---- folders that are not a lerobot policy the rig can run ---------------------------------------------------
 
 

@@ -217,11 +217,14 @@ class ConsoleControl(TrialControl):
 
 @dataclass
 class ServePolicy:
-    """Serve a stage-II checkpoint over a websocket, for `vtam eval --policy-url` and the app's Evaluate view
-    (run it on the GPU box; the rig's machine needs no torch)."""
+    """Serve a stage-II checkpoint (or a policy saved by lerobot) over a websocket, for `vtam eval --policy-url`
+    and the app's Evaluate view (run it on the GPU box; the rig's machine needs no torch)."""
 
-    checkpoint: Path
+    checkpoint: Path | None = None
     """A stage-II checkpoint: a run folder (its latest checkpoint) or one checkpoints/step_N folder."""
+    lerobot_policy: Path | None = None
+    """Instead of --checkpoint: a policy saved by lerobot (ACT, Diffusion, ...: its pretrained_model/ folder, or
+    the lerobot-train output folder for its last checkpoint), run with its own pre- and post-processors."""
     host: str = "127.0.0.1"
     """Interface to bind; anything but loopback serves the policy to the network and needs --token."""
     token: str | None = None
@@ -239,6 +242,13 @@ class ServePolicy:
     def run(self) -> int:
         from train.policy import TOKEN_ENV, is_loopback
 
+        if (self.checkpoint is None) == (self.lerobot_policy is None):
+            print(
+                "error: give the policy to serve: --checkpoint RUN (a VTAM stage-II run) or --lerobot-policy "
+                "PATH (a policy folder lerobot saved), one of the two",
+                file=sys.stderr,
+            )
+            return 2
         # before the checkpoint loads (which takes a while): a server the network can reach needs a token
         token = self.token if self.token is not None else os.environ.get(TOKEN_ENV) or None
         if token is not None and not token.strip():
@@ -260,11 +270,19 @@ class ServePolicy:
                 flush=True,
             )
         from train.checkpoints import resolve_checkpoint
-        from train.policy import LocalPolicy, PolicyServer
+        from train.policy import LocalPolicy, Policy, PolicyServer
 
         try:
-            resolve_checkpoint(self.checkpoint)  # a missing one is said at once, before torch loads
-            policy = LocalPolicy(self.checkpoint, device=self.device, denoise_steps=self.denoise_steps)
+            policy: Policy
+            if self.lerobot_policy is not None:
+                from train.lerobot_policy import LeRobotPolicy, resolve_pretrained
+
+                resolve_pretrained(self.lerobot_policy)  # a wrong folder is said at once, before torch loads
+                policy = LeRobotPolicy(self.lerobot_policy, device=self.device)
+            else:
+                assert self.checkpoint is not None
+                resolve_checkpoint(self.checkpoint)  # a missing one is said at once, before torch loads
+                policy = LocalPolicy(self.checkpoint, device=self.device, denoise_steps=self.denoise_steps)
             server = PolicyServer(policy, host=self.host, port=self.port, token=token).start()
         except (FileNotFoundError, ValueError, RuntimeError, OSError) as e:
             print(f"error: {e}", file=sys.stderr)
