@@ -245,6 +245,9 @@ class Convert:
     """When a stream has a gap beyond tolerance: drop the whole episode, or keep the spans between gaps."""
     min_span_s: float = 2.0
     """With --on-gap drop-span: spans shorter than this are dropped too."""
+    tolerance_ms: float | None = None
+    """How far a stream's sample may lie from a grid tick before the tick counts as missing (default: from each
+    stream's rate); a larger value bridges the stalls of a recording made on a busy machine."""
     force_method: str | None = None
     """Virtual-force estimator: paper (Farneback), dis, or markers (default: the benchmark's winner)."""
     codec: str = "h264"
@@ -272,6 +275,7 @@ class Convert:
                 action_space=self.action_space,
                 on_gap=self.on_gap,
                 min_span_s=self.min_span_s,
+                tolerance_ms=self.tolerance_ms,
                 force_method=self.force_method,
                 codec=self.codec,
                 preset=int(self.preset) if self.preset is not None and self.preset.isdigit() else self.preset,
