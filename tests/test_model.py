@@ -11,7 +11,7 @@ import torch
 from safetensors.torch import save_file
 from torch import Tensor, nn
 
-from train.config import PRESETS, TrainConfig
+from train.config import PRESETS, TrainConfig, with_ablation
 from train.model import VTAM, load_backbone_checkpoint
 
 B = 2
@@ -222,6 +222,44 @@ def test_no_force_reg_has_no_force_term() -> None:
     torch.testing.assert_close(
         with_force["loss"], with_force["action"] + with_force["state"] + with_force["force"]
     )
+
+
+def expert_inputs(model: VTAM) -> list[Tensor]:
+    """Every `noisy` chunk (B, H, 26) the expert is given from now on."""
+    seen: list[Tensor] = []
+    model.expert.register_forward_pre_hook(lambda module, args: seen.append(args[0].detach().clone()))
+    return seen
+
+
+@pytest.mark.parametrize("ablation", ["no-force-reg", "vision-only"])
+def test_without_the_force_target_the_expert_never_sees_a_force(ablation: str) -> None:
+    """Issue 15: with force_weight = 0 the measured force rode into the expert through the noisy chunk in
+    training, while at inference those channels were noise. Now they are zeros in both, and the loss cannot
+    depend on the force at all."""
+    config = with_ablation(TINY, ablation)
+    model = build(config)
+    batch = make_batch(config)
+    seen = expert_inputs(model)
+    losses = []
+    for scale in (1.0, 100.0):
+        torch.manual_seed(3)  # the same sigma and noise for both forces
+        losses.append(model.stage2_loss({**batch, "force": batch["force"] * scale}))
+    for key in ("loss", "action", "state"):
+        torch.testing.assert_close(losses[0][key], losses[1][key])
+    model.eval()
+    out = model.predict_chunk(batch, steps=3)
+    assert "force" not in out and out["action"].shape == (B, config.data.action_horizon, 7)
+    assert len(seen) == 2 + 3
+    assert all(torch.count_nonzero(noisy[..., 7:10]) == 0 for noisy in seen)
+    assert all(torch.count_nonzero(noisy[..., :7]) > 0 for noisy in seen)
+
+    full = build(TINY)
+    seen = expert_inputs(full)
+    batch = make_batch(TINY)
+    full.stage2_loss(batch)
+    full.eval()
+    assert "force" in full.predict_chunk(batch, steps=2)
+    assert all(torch.count_nonzero(noisy[..., 7:10]) > 0 for noisy in seen)
 
 
 def test_padded_action_steps_get_no_loss() -> None:

@@ -4,12 +4,19 @@ The two stages of the paper are one config that differs in `stage`: stage 1 trai
 backbone (flow matching on VAE latents of future frames), stage 2 freezes it and trains the action expert
 (flow matching on [action; virtual force; state] chunks). Presets:
 
-    tiny          a few layers at 64x64: runs on a CPU in seconds (tests)
+    tiny          a few layers at 64x64 on a random VAE: runs on a CPU in seconds (tests)
+    cpu           a model and inputs sized so each stage trains in ~20 minutes on 2 CPU cores, on a VAE trained
+                  on the dataset's own frames (`train/autoencoder.py`)
     small         one GPU
     paper         28 layers, 32 heads x 64 = 2048 hidden, 192x256, 9-frame chunks, 54-step actions (appendix A)
-    vision-only   the paper's ablation: no tactile view
-    late-fusion   tactile only at the action head (not a backbone view)
-    no-force-reg  no virtual-force term in the stage-II loss
+    vision-only   paper + the vision-only ablation, late-fusion and no-force-reg likewise
+
+The paper's ablations (Table 2) are an option that applies to any preset, `--ablation NAME` (`with_ablation`),
+recorded in every checkpoint:
+
+    vision-only   no tactile input at all: no tactile view and no virtual-force target (GE-Act's baseline)
+    late-fusion   tactile only at the action head (not a backbone view); the force target stays
+    no-force-reg  no virtual-force term in the stage-II loss, and no force channels in the expert's input
 
 Every check that can fail runs in `__post_init__`, before any compute, and says how to fix it.
 """
@@ -23,6 +30,8 @@ from typing import Literal
 
 VIEWS = ("front", "wrist", "tactile")
 ACTION_DIM, FORCE_DIM, STATE_DIM = 7, 3, 16
+ABLATIONS = ("none", "vision-only", "late-fusion", "no-force-reg")
+Ablation = Literal["none", "vision-only", "late-fusion", "no-force-reg"]
 
 
 class ConfigError(ValueError):
@@ -44,9 +53,12 @@ class ModelConfig:
     max_views: int = 3  # size of the learned view embedding table
     expert_width: int = 512  # action expert hidden size
     expert_heads: int = 16
-    vae: Literal["ltx", "tiny"] = (
-        "ltx"  # "ltx": LTX-Video's VAE (32x spatial, 8x temporal); "tiny": for tests
-    )
+    # "ltx": LTX-Video's VAE from --vae-path (32x spatial, 8x temporal); "tiny": randomly initialised, for
+    # tests (8x, 4x); "learned": a small VAE trained on the dataset's own frames first (train/autoencoder.py;
+    # 16x, 4x), since no pretrained weights can be downloaded on a machine without a GPU or network
+    vae: Literal["ltx", "tiny", "learned"] = "ltx"
+    # widths of the learned VAE's two down blocks (its decoder mirrors them)
+    vae_channels: tuple[int, int] = (64, 128)
     activation_checkpointing: bool = False  # recompute activations in the backward pass (large presets)
 
     @property
@@ -55,7 +67,7 @@ class ModelConfig:
 
     @property
     def spatial_compression(self) -> int:
-        return 32 if self.vae == "ltx" else 8
+        return {"ltx": 32, "tiny": 8, "learned": 16}[self.vae]
 
     @property
     def temporal_compression(self) -> int:
@@ -84,6 +96,17 @@ class DataConfig:
     frame_stride: int = 1  # frames between consecutive future frames
     action_horizon: int = 54  # actions per chunk (at 30 Hz)
     use_force: bool = True  # the virtual force is part of the stage-II target
+    # Augmentation. GE-Act's public trainer jitters the colour of every camera clip (brightness 0.3, contrast 0.4,
+    # saturation 0.5, hue 0.1; one draw per clip, the same over its frames) and does not random-crop; the paper
+    # names neither. The tactile view is never jittered: its colours are the gel's deformation signal.
+    color_jitter: tuple[float, float, float, float] = (0.3, 0.4, 0.5, 0.1)
+    # With the latent cache the jitter is drawn per episode: the cache holds this many jittered copies of every
+    # camera view besides the plain one (each copy of an episode one draw), and each sample reads one of them
+    # at random. 0 turns colour jitter off. Each copy costs one more encode of the camera views and their disk.
+    jitter_copies: int = 0
+    # Random shift (DrQ-style random crop on the latent grid): every view of a sample is shifted by up to this many
+    # latent cells (edge-padded), the same for all its frames; 0 = none (GE-Act: random_crop False)
+    latent_shift: int = 0
     latent_cache: bool = True  # encode every view once per dataset + preset and reuse the latents
     workers: int = 2  # dataloader processes
 
@@ -100,6 +123,10 @@ class DataConfig:
         for name in ("memory_frames", "memory_stride", "frame_stride", "action_horizon"):
             if getattr(self, name) < 0 or (name != "memory_frames" and getattr(self, name) < 1):
                 raise ConfigError(f"data.{name} must be positive")
+        if self.jitter_copies < 0 or self.latent_shift < 0 or min(self.color_jitter) < 0:
+            raise ConfigError("data.jitter_copies, data.latent_shift and data.color_jitter must be >= 0")
+        if self.color_jitter[3] > 0.5:
+            raise ConfigError(f"data.color_jitter's hue ({self.color_jitter[3]}) must be <= 0.5")
 
 
 @dataclass(frozen=True)
@@ -110,10 +137,15 @@ class OptimConfig:
     warmup_steps: int = 1000  # linear warm-up, then constant
     grad_clip: float = 1.0
     batch_size: int = 16  # per device
+    # Exponential moving average of the trained weights, what checkpoints serve as the policy and as stage II's
+    # backbone; 0 = none. The paper gives no EMA for VTAM (its pi0.5 baseline uses 0.999); GE-Act has none.
+    ema_decay: float = 0.0
 
     def __post_init__(self) -> None:
         if self.lr <= 0 or self.batch_size < 1 or self.warmup_steps < 0 or self.grad_clip <= 0:
             raise ConfigError("optim: lr and grad_clip must be > 0, batch_size >= 1, warmup_steps >= 0")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ConfigError(f"optim.ema_decay = {self.ema_decay}: use 0 (no EMA) or a decay in (0, 1)")
 
 
 @dataclass(frozen=True)
@@ -129,6 +161,9 @@ class TrainConfig:
     """`vtam train`: one of the presets, with any field overridden from the command line."""
 
     preset: str = "paper"  # the preset these values came from (recorded in every checkpoint)
+    # the paper's ablation these values implement (`with_ablation`; "none": the full model): recorded in every
+    # checkpoint and checked against the fields it sets, so a run never claims an ablation it does not train
+    ablation: Ablation = "none"
     stage: Literal[1, 2] = 1
     dataset: Path | None = None  # a LeRobot dataset made by `vtam convert`
     out: Path = Path("runs/vtam")  # checkpoints, metrics.jsonl
@@ -175,6 +210,24 @@ class TrainConfig:
             raise ConfigError("cannot --resume and --init at once: resume continues a run, init starts one")
         if self.steps < 1:
             raise ConfigError("steps must be >= 1")
+        d, loss = self.data, self.loss
+        wrong = {
+            "none": None,
+            "vision-only": self.needs_tactile or self.predicts_force,
+            "late-fusion": not d.tactile_at_action_head,
+            "no-force-reg": loss.force_weight != 0,
+        }.get(self.ablation)
+        if wrong:
+            raise ConfigError(
+                f"ablation {self.ablation!r} does not match the other fields (views {d.views}, "
+                f"tactile_at_action_head {d.tactile_at_action_head}, use_force {d.use_force}, force_weight "
+                f"{loss.force_weight}): set it with --ablation {self.ablation}, which sets them"
+            )
+
+    @property
+    def predicts_force(self) -> bool:
+        """Whether the expert's force channels are a target; without it they are zeros in and out of the expert."""
+        return self.data.use_force and self.loss.force_weight > 0
 
     @property
     def needs_tactile(self) -> bool:
@@ -214,6 +267,57 @@ def _tiny() -> TrainConfig:
     )
 
 
+def _cpu() -> TrainConfig:
+    """Sized from `bench/train_step.py --preset cpu` on this project's 2-core machine (figures in the README).
+
+    Differs from the paper where two CPU cores demand it, and says why:
+    * the VAE is "learned" on the dataset's own frames (no pretrained weights can be had here) at 16x spatial
+      compression, and the views are 64x64: 4x4 = 16 tokens per latent frame (paper 6x8 = 48), since the step's
+      cost is dominated by the token count (3 views x 4 latent frames x 16 = 192 tokens a sample; at 8x the same
+      model measured ~4x slower a step);
+    * 4 blocks of 4 x 32 = 128 hidden (paper 28 of 2048), expert 128 wide (paper 512): ~1.6 M parameters per stage;
+    * 2 memory frames 15 apart (paper 4, 8 apart): the same ~1 s of history for half the memory tokens;
+    * the 5-frame video chunk is strided 13 frames, so it covers 52 of the 54 actions' 1.8 s, as GE-Act pairs
+      its video chunk with the action chunk; the action chunk keeps the paper's 54 steps (1.8 s at 30 Hz), long
+      enough for a CPU policy's chunk (a few hundred ms) to stream without holding the arm;
+    * 32-token captions (paper 128: a task instruction is ~12 T5 tokens), still 4096 wide so a local T5 fits;
+    * lr 5e-4 with 200 warm-up steps in both stages (paper 3e-4 / 5e-5 over 1000): a few thousand steps, not 50k;
+    * EMA 0.995 of the weights (the paper names none): it smooths the last few hundred of a short run's steps;
+    * colour jitter stays off (the sim's lighting and colours never change, and each jittered copy would
+      add a full encode of the camera views to the cache build); no random shift (a cell is 16 px at 64x64).
+    """
+    return TrainConfig(
+        preset="cpu",
+        steps=3000,
+        mixed_precision="no",
+        checkpoint_every=500,
+        log_every=10,
+        model=ModelConfig(
+            layers=4,
+            heads=4,
+            head_dim=32,
+            cross_attention_dim=128,
+            caption_tokens=32,
+            latent_channels=32,
+            cross_view_every=2,
+            expert_width=128,
+            expert_heads=4,
+            vae="learned",
+        ),
+        data=DataConfig(
+            height=64,
+            width=64,
+            memory_frames=2,
+            memory_stride=15,
+            future_frames=5,
+            frame_stride=13,
+            action_horizon=54,
+            workers=0,  # the cached latents are memory-mapped reads; worker processes would only share 2 cores
+        ),
+        optim=OptimConfig(lr=5e-4, warmup_steps=200, batch_size=16, ema_decay=0.995),
+    )
+
+
 def _small() -> TrainConfig:
     return TrainConfig(
         preset="small",
@@ -230,24 +334,41 @@ def _paper() -> TrainConfig:
     return TrainConfig(preset="paper", model=ModelConfig(activation_checkpointing=True))
 
 
-def _ablation(name: str, base: TrainConfig, **data_or_loss: object) -> TrainConfig:
-    data = {k: v for k, v in data_or_loss.items() if k in {f.name for f in dataclasses.fields(DataConfig)}}
-    loss = {k: v for k, v in data_or_loss.items() if k in {f.name for f in dataclasses.fields(LossConfig)}}
-    return dataclasses.replace(
-        base,
-        preset=name,
-        data=dataclasses.replace(base.data, **data),  # type: ignore[arg-type]
-        loss=dataclasses.replace(base.loss, **loss),  # type: ignore[arg-type]
-    )
+def with_ablation(config: TrainConfig, ablation: str, *, name: str | None = None) -> TrainConfig:
+    """`config` turned into one of the paper's ablations (module doc); `name` renames the preset it records."""
+    if ablation not in ABLATIONS:
+        raise ConfigError(f"unknown ablation {ablation!r}; choose one of {', '.join(ABLATIONS)}")
+    if config.ablation not in ("none", ablation):
+        raise ConfigError(
+            f"preset {config.preset!r} is already the {config.ablation!r} ablation; start from a full preset "
+            f"(tiny, cpu, small, paper) for --ablation {ablation}"
+        )
+    data, loss = config.data, config.loss
+    if ablation == "vision-only":
+        # GE-Act's vision-only policy sees no touch at all: no tactile view and no force target (a force target
+        # would be tactile supervision reaching the vision model through the loss)
+        data = dataclasses.replace(
+            data, views=_cameras(data.views), tactile_at_action_head=False, use_force=False
+        )
+    elif ablation == "late-fusion":
+        data = dataclasses.replace(data, views=_cameras(data.views), tactile_at_action_head=True)
+    elif ablation == "no-force-reg":
+        loss = dataclasses.replace(loss, force_weight=0.0)
+    named = name or config.preset
+    return dataclasses.replace(config, preset=named, ablation=ablation, data=data, loss=loss)  # type: ignore[arg-type]
+
+
+def _cameras(views: tuple[str, ...]) -> tuple[str, ...]:
+    return tuple(v for v in views if v != "tactile")
 
 
 PRESETS: dict[str, TrainConfig] = {
     "tiny": _tiny(),
+    "cpu": _cpu(),
     "small": _small(),
     "paper": _paper(),
-    "vision-only": _ablation("vision-only", _paper(), views=("front", "wrist")),
-    "late-fusion": _ablation("late-fusion", _paper(), views=("front", "wrist"), tactile_at_action_head=True),
-    "no-force-reg": _ablation("no-force-reg", _paper(), force_weight=0.0),
+    # the paper's Table 2 under their names: paper + the ablation (any preset takes --ablation NAME)
+    **{name: with_ablation(_paper(), name, name=name) for name in ABLATIONS[1:]},
 }
 
 

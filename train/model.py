@@ -77,6 +77,13 @@ class VTAM(nn.Module):
             raise KeyError("late fusion (data.tactile_at_action_head) needs batch['tactile'] (B, L_t, C)")
         return batch["tactile"]
 
+    def _mask_force(self, z: Tensor) -> Tensor:
+        """z (B, H, 26) with its force channels zeroed when the force is no target (the same in training and
+        inference, so the expert never sees a force it was not taught to denoise); unchanged otherwise."""
+        if self.config.predicts_force:
+            return z
+        return torch.cat([z[..., ACTION], torch.zeros_like(z[..., FORCE]), z[..., STATE]], dim=-1)
+
     # -- stage I --------------------------------------------------------------------------------------
 
     def stage1_loss(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
@@ -132,18 +139,19 @@ class VTAM(nn.Module):
         Uses the stage-I keys plus "state" (B, 16), "actions" (B, H, 7), "force" (B, H, 3), "future_state"
         (B, H, 16), "action_pad" (B, H) and, under late fusion, "tactile" (B, L_t, C).
         Returns {"loss", "action", "state", "force"} scalars; loss = action + l1 state + l2 force, and the
-        force term is 0 (not computed) when loss.force_weight is 0 or data.use_force is False.
+        force term is 0 (not computed) when loss.force_weight is 0 or data.use_force is False. Then the force
+        channels are zeros in the expert's input too, here and in `predict_chunk`: the ablation removes the force
+        objective and every path by which the measured force could reach the expert (issue 15).
         """
         hidden = self.backbone_features(batch)
         actions = batch["actions"]
         b, horizon, _ = actions.shape
-        use_force = self.config.data.use_force and self.config.loss.force_weight > 0
-        # Without the force term the force channels are zeros, still denoised (the layout stays 26 wide).
-        force = batch["force"] if self.config.data.use_force else actions.new_zeros(b, horizon, FORCE_DIM)
+        predicts_force = self.config.predicts_force
+        force = batch["force"] if predicts_force else actions.new_zeros(b, horizon, FORCE_DIM)
         z0 = torch.cat([actions, force, batch["future_state"]], dim=-1)  # (B, H, 26)
         sigma = shift_sigmas(torch.rand(b, device=z0.device, dtype=z0.dtype), self.shift)
         eps = torch.randn_like(z0)
-        noisy = (1 - sigma[:, None, None]) * z0 + sigma[:, None, None] * eps
+        noisy = self._mask_force((1 - sigma[:, None, None]) * z0 + sigma[:, None, None] * eps)
         velocity = self.expert(
             noisy, batch["state"], sigma * TIMESTEP_SCALE, hidden, tactile=self._tactile(batch)
         )
@@ -154,7 +162,7 @@ class VTAM(nn.Module):
         state_loss = _masked_mse(velocity[..., STATE], target[..., STATE], valid)
         loss = action_loss + self.config.loss.state_weight * state_loss
         force_loss = z0.new_zeros(())
-        if use_force:
+        if predicts_force:
             force_loss = _masked_mse(velocity[..., FORCE], target[..., FORCE], valid)
             loss = loss + self.config.loss.force_weight * force_loss
         return {
@@ -171,7 +179,8 @@ class VTAM(nn.Module):
         """One action chunk: the backbone once (its hidden states cached), then `steps` Euler steps of the expert.
 
         Uses "latents", "cond_mask", "caption", "caption_mask", "state" (B, 16) and, under late fusion,
-        "tactile". Returns {"action": (B, H, 7), "force": (B, H, 3), "state": (B, H, 16)}, normalised.
+        "tactile". Returns {"action": (B, H, 7), "force": (B, H, 3), "state": (B, H, 16)}, normalised; "force" is
+        absent when the model predicts none (`TrainConfig.predicts_force`).
         """
         hidden = self.backbone_features(batch)
         state = batch["state"]
@@ -187,12 +196,17 @@ class VTAM(nn.Module):
         sigmas = shift_sigmas(
             torch.linspace(1.0, 0.0, steps + 1, device=state.device, dtype=state.dtype), self.shift
         )
+        z = self._mask_force(z)
         for sigma, sigma_next in itertools.pairwise(sigmas):
             velocity = self.expert(
                 z, state, sigma.expand(b) * TIMESTEP_SCALE, hidden, tactile=self._tactile(batch)
             )
-            z = z + (sigma_next - sigma) * velocity  # Euler step towards sigma = 0 (the data)
-        return {"action": z[..., ACTION], "force": z[..., FORCE], "state": z[..., STATE]}
+            # an Euler step towards sigma = 0 (the data)
+            z = self._mask_force(z + (sigma_next - sigma) * velocity)
+        out = {"action": z[..., ACTION], "state": z[..., STATE]}
+        if self.config.predicts_force:
+            out["force"] = z[..., FORCE]
+        return out
 
     # -- what trains ----------------------------------------------------------------------------------
 

@@ -47,7 +47,7 @@ class Observation:
 @dataclass
 class Chunk:
     action: np.ndarray  # (H, 7)
-    force: np.ndarray  # (H, 3)
+    force: np.ndarray  # (H, 3); NaN from a policy trained without the force target (vision-only, no-reg)
     state: np.ndarray  # (H, 16)
     latency_s: float = 0.0  # time the policy took to produce it
 
@@ -184,11 +184,16 @@ class LocalPolicy:
                 z = encoded["tactile"]  # (1, C, M + 1, h, w) -> tokens (1, (M + 1) h w, C)
                 batch["tactile"] = z.flatten(2).transpose(1, 2)
             out = self.model.predict_chunk(batch, steps=self.denoise_steps, generator=self.generator)
+        action = out["action"][0].float().cpu()
+        if "force" not in out:
+            force = np.full((action.shape[0], 3), np.nan, dtype=np.float32)  # never predicted: not a value
+        elif "force" in self.normalizer.mean:
+            force = self.normalizer.denormalize("force", out["force"][0].float().cpu()).numpy()
+        else:
+            force = out["force"][0].float().cpu().numpy()
         return Chunk(
-            action=self.normalizer.denormalize("action", out["action"][0].float().cpu()).numpy(),
-            force=self.normalizer.denormalize("force", out["force"][0].float().cpu()).numpy()
-            if "force" in self.normalizer.mean
-            else out["force"][0].float().cpu().numpy(),
+            action=self.normalizer.denormalize("action", action).numpy(),
+            force=force,
             state=self.normalizer.denormalize("state", out["state"][0].float().cpu()).numpy(),
             latency_s=time.perf_counter() - t0,
         )

@@ -358,36 +358,42 @@ class Train:
     """Train VTAM on a dataset from `vtam convert`: stage 1 (video backbone) or stage 2 (action expert).
 
     `vtam train --preset tiny --dataset PATH --stage 1 --steps N --out DIR`, then
-    `vtam train --preset tiny --dataset PATH --stage 2 --init DIR --steps N --out DIR2`. Presets: tiny, small,
-    paper, vision-only, late-fusion, no-force-reg; any field can be overridden (`vtam train --preset tiny
-    --help` lists them all with the preset's values).
+    `vtam train --preset tiny --dataset PATH --stage 2 --init DIR --steps N --out DIR2`. Presets: tiny, cpu,
+    small, paper, and paper's ablations vision-only, late-fusion, no-force-reg; `--ablation NAME` makes any
+    preset one of those ablations (`--preset cpu --ablation vision-only`); any field can be overridden
+    (`vtam train --preset tiny --help` lists them all with the preset's values).
     """
 
     preset: str = "paper"
     """The named configuration to start from."""
+    ablation: str = "none"
+    """One of the paper's ablations applied to the preset: none, vision-only, late-fusion, no-force-reg."""
 
 
 def train_main(args: list[str]) -> int:
     """`vtam train`: the preset named by --preset supplies the defaults every other option overrides."""
-    from train.config import PRESETS, ConfigError, preset, stage_defaults
+    from train.config import PRESETS, ConfigError, preset, stage_defaults, with_ablation
 
-    name = "paper"
+    # --preset and --ablation pick the defaults, so they are read before tyro parses the rest against them
+    chosen = {"--preset": "paper", "--ablation": "none"}
     rest: list[str] = []
     it = iter(args)
     for arg in it:
-        if arg == "--preset":
-            name = next(it, "")
-        elif arg.startswith("--preset="):
-            name = arg.split("=", 1)[1]
+        flag, eq, value = arg.partition("=")
+        if flag in chosen:
+            chosen[flag] = value if eq else next(it, "")
         else:
             rest.append(arg)
+    name, ablation = chosen["--preset"], chosen["--ablation"]
     if name not in PRESETS:
         print(f"error: unknown preset {name!r}; choose one of {', '.join(PRESETS)}", file=sys.stderr)
         return 2
     from train.config import TrainConfig
 
     try:
-        config = tyro.cli(TrainConfig, default=preset(name), args=rest, prog=f"vtam train --preset {name}")
+        default = with_ablation(preset(name), ablation) if ablation != "none" else preset(name)
+        prog = f"vtam train --preset {name}" + (f" --ablation {ablation}" if ablation != "none" else "")
+        config = tyro.cli(TrainConfig, default=default, args=rest, prog=prog)
         config = stage_defaults(config)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -35,7 +35,8 @@ from collect.files import write_json_atomic
 from train.checkpoints import CHECKPOINTS, LATEST
 from web.paths import DataRoot, check_name, shown
 
-PRESETS = ("tiny", "small", "paper", "vision-only", "late-fusion", "no-force-reg")  # train.config.PRESETS
+# train.config.PRESETS
+PRESETS = ("tiny", "cpu", "small", "paper", "vision-only", "late-fusion", "no-force-reg")
 TRAINER = (sys.executable, "-m", "vtam", "train")
 JOB_FILE, EXIT_FILE, LOG_FILE, METRICS_FILE = "job.json", "exit.json", "train.log", "metrics.jsonl"
 STEP_RE = re.compile(r"^step_(\d+)$")
