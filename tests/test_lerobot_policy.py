@@ -191,6 +191,84 @@ def test_the_chunk_is_in_the_datasets_units_and_rig_frames_are_resized_to_the_da
     np.testing.assert_allclose(chunk.action, act.predict(small).action, rtol=1e-5, atol=1e-6)
 
 
+@pytest.fixture(scope="module")
+def diffusion_folder(small_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny Diffusion Policy on two observation steps, built and saved by lerobot's own Python API as
+    lerobot-train saves a checkpoint (untrained: what matters is what it is given). Diffusion wants every
+    image feature of one shape, so it is given the two cameras, as `--policy.input_features` would."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.policies import make_policy, make_pre_post_processors
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    meta = LeRobotDatasetMetadata("local/chip", root=small_dataset)
+    h, w = DATASET_SIZE["front"]
+    config = DiffusionConfig(
+        device="cpu",
+        push_to_hub=False,
+        n_obs_steps=2,
+        horizon=8,
+        n_action_steps=4,
+        num_inference_steps=2,
+        down_dims=(16, 32),
+        diffusion_step_embed_dim=16,
+        spatial_softmax_num_keypoints=8,
+        crop_shape=None,
+        pretrained_backbone_weights=None,
+        input_features={
+            "observation.images.front": PolicyFeature(FeatureType.VISUAL, (3, h, w)),
+            "observation.images.wrist": PolicyFeature(FeatureType.VISUAL, (3, h, w)),
+            "observation.state": PolicyFeature(FeatureType.STATE, (16,)),
+        },
+    )
+    policy = make_policy(config, ds_meta=meta)
+    pre, post = make_pre_post_processors(config, dataset_stats=meta.stats)
+    folder = tmp_path_factory.mktemp("diffusion") / "chip_diffusion" / "pretrained_model"
+    for saved in (policy, pre, post):
+        saved.save_pretrained(folder)
+    return folder
+
+
+def test_diffusion_is_given_its_observation_steps_oldest_first_as_lerobot_stacks_them(
+    diffusion_folder: Path,
+) -> None:
+    import torch
+    from lerobot.policies import get_policy_class, make_pre_post_processors
+    from lerobot.policies.utils import prepare_observation_for_inference
+
+    diffusion = LeRobotPolicy(diffusion_folder)
+    assert diffusion.spec == PolicySpec(
+        views=("front", "wrist"),
+        memory_frames=1,  # n_obs_steps = 2: the frame one tick ago, then the current one
+        memory_stride=1,
+        horizon=4,  # n_action_steps, from the current observation on
+        checkpoint="diffusion:chip_diffusion",
+    )
+    obs = observation(diffusion.spec, DATASET_SIZE)
+    policy = get_policy_class("diffusion").from_pretrained(diffusion_folder).eval()
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(diffusion_folder))
+    steps = []
+    for k in range(2):  # each observation step as lerobot prepares a frame, then stacked in time
+        frame = {f"observation.images.{v}": frames[k] for v, frames in obs.images.items()}
+        frame["observation.state"] = obs.state.copy()
+        steps.append(prepare_observation_for_inference(frame, torch.device("cpu"), obs.task))
+    batch: dict[str, Any] = {
+        key: torch.stack([s[key] for s in steps], dim=1) for key in steps[0] if key.startswith("observation")
+    }
+    batch["task"] = obs.task
+    with torch.inference_mode():
+        torch.manual_seed(3)  # the same starting noise for lerobot's run and the adapter's
+        expected = post(policy.predict_action_chunk(pre(batch)))[0].numpy()
+    torch.manual_seed(3)
+    chunk = diffusion.predict(obs)
+    assert chunk.action.shape == (4, 7)
+    np.testing.assert_allclose(chunk.action, expected, rtol=1e-5, atol=1e-6)
+    # another frame one tick ago, the same current one: the policy sees the memory frame too
+    earlier = {v: np.stack([rig_frame(v, 5, DATASET_SIZE), f[-1]]) for v, f in obs.images.items()}
+    torch.manual_seed(3)
+    assert not np.allclose(diffusion.predict(Observation(earlier, obs.state, obs.task)).action, chunk.action)
+
+
 def test_bad_observations_are_refused_naming_what_is_wrong(act: LeRobotPolicy) -> None:
     obs = observation(act.spec)
     with pytest.raises(ValueError, match="no 'wrist' images"):
