@@ -276,6 +276,9 @@ def test_bad_observations_are_refused_naming_what_is_wrong(act: LeRobotPolicy) -
     two = {v: np.concatenate([f, f]) for v, f in obs.images.items()}
     with pytest.raises(ValueError, match=r"front: frames of shape \(2, 480, 640, 3\).*1 RGB frame"):
         act.predict(Observation(two, obs.state, obs.task))
+    floats = {v: f.astype(np.float32) / 255 for v, f in obs.images.items()}
+    with pytest.raises(ValueError, match="front: frames of dtype float32 given; the rig's frames are uint8"):
+        act.predict(Observation(floats, obs.state, obs.task))
     with pytest.raises(ValueError, match=r"observation.state has shape \(7,\)"):
         act.predict(Observation(obs.images, obs.state[:7], obs.task))
 

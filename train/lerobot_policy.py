@@ -236,9 +236,8 @@ class LeRobotPolicy:
             pre, post = make_pre_post_processors(
                 config, pretrained_path=str(folder), preprocessor_overrides=overrides
             )
-        except (
-            Exception
-        ) as e:  # lerobot raises KeyError, ValueError, ImportError and its own migration errors
+        # lerobot raises KeyError, ValueError, ImportError and its own migration errors here
+        except Exception as e:
             raise LeRobotPolicyError(
                 f"{folder}: lerobot cannot load its {PREPROCESSOR} / {POSTPROCESSOR} ({type(e).__name__}: {e})"
             ) from e
@@ -251,7 +250,7 @@ class LeRobotPolicy:
         self._views = views
         self._n_obs = memory + 1
         self._lock = threading.Lock()  # the processors hold per-call state; the server may call from threads
-        horizon = self._dry_run(stride)
+        horizon = self._dry_run()
         self._spec = PolicySpec(
             views=tuple(views),
             memory_frames=memory,
@@ -264,7 +263,7 @@ class LeRobotPolicy:
     def spec(self) -> PolicySpec:
         return self._spec
 
-    def _dry_run(self, stride: int) -> int:
+    def _dry_run(self) -> int:
         """One chunk from a grey scene at load: the chunk's length, and any input the model reads that the rig
         does not give fails here (naming it) rather than in the first trial."""
         images = {
@@ -300,6 +299,10 @@ class LeRobotPolicy:
                 raise ValueError(
                     f"{view}: frames of shape {frames.shape} given; the policy takes {self._n_obs} RGB "
                     f"frame(s) (T, H, W, 3): {self._n_obs - 1} memory frame(s) + the current one"
+                )
+            if frames.dtype != np.uint8:
+                raise ValueError(
+                    f"{view}: frames of dtype {frames.dtype} given; the rig's frames are uint8 RGB"
                 )
         state = np.asarray(observation.state, dtype=np.float32)
         if state.shape != (STATE_DIM,):
