@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -81,6 +83,25 @@ def test_a_stage_1_checkpoint_is_refused_before_the_rig_opens(
     run = vtam("eval", "--checkpoint", str(tiny_checkpoints[0]), "--out", str(tmp_path / "eval"))
     assert run.returncode == 2 and "stage-1 checkpoint; a policy needs stage 2" in run.stderr
     assert not (tmp_path / "eval").exists()
+
+
+def test_vtam_eval_runs_a_checkpoint_in_a_policy_server_child_that_ends_with_it(
+    tiny_checkpoints: tuple[Path, Path], tmp_path: Path
+) -> None:
+    out = tmp_path / "eval"
+    run = vtam(
+        "eval", "--checkpoint", str(tiny_checkpoints[1]), "--trials", "1", "--seconds", "3", "--out", str(out)
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
+    # the policy ran out of the rig's process, in a `vtam serve-policy` child of its own, as in the app
+    served = re.search(r"the policy is served by pid (\d+) at ws://127\.0\.0\.1:\d+", run.stdout)
+    assert served is not None, run.stdout
+    with pytest.raises(ProcessLookupError):  # and it ended with the evaluation
+        os.kill(int(served.group(1)), 0)
+    # the trial's line carries the policy's figures, the share of ticks held among them
+    assert re.search(r"trial seed \d+: .*actions sent, \d+ ticks held \(\d+\.\d%\)", run.stdout), run.stdout
+    (trial,) = trials_from_folders([out])
+    assert trial.checkpoint.startswith("s2/step_")
 
 
 RIG_WITHOUT_JUDGE = """

@@ -20,6 +20,7 @@ import pytest
 from collect.config import SimCameraConfig
 from collect.devices import ArmState, Sample, TeleopCommand
 from collect.eval.oracle import OraclePolicy
+from collect.eval.policy_process import PolicyError, PolicyProcess
 from collect.eval.protocol import EVAL_SEED
 from collect.recorder.episode import read_sidecar
 from collect.recorder.recorder import RecorderSettings
@@ -30,7 +31,6 @@ from tests.waiting import wait_for
 from train.policy import Chunk, Observation, PolicyServer, PolicySpec
 from web.evaluate import Evaluation
 from web.paths import DataRoot
-from web.policy_process import PolicyError, PolicyProcess
 from web.record import NotAllowed, RecordSession, Setup, app_rig
 from web.train import TrainJobs
 

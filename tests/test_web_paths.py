@@ -19,12 +19,12 @@ import pytest
 
 import web.train
 from collect.config import SimCameraConfig
+from collect.eval.policy_process import PolicyError
 from collect.recorder.recorder import RecorderSettings
 from collect.session import wait_until_live
 from web.curate import Curation
 from web.evaluate import Evaluation
 from web.paths import Area, DataRoot, PathError, check_name, shown
-from web.policy_process import PolicyError
 from web.record import NotAllowed, RecordSession, Setup, app_rig
 from web.train import PATH_FLAGS, JobError, TrainJobs
 

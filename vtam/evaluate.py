@@ -7,6 +7,7 @@ import os
 import signal
 import sys
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,9 +21,11 @@ class Eval:
     and scored; the table (successes / trials with Wilson 95% intervals, checkpoints side by side) is printed
     and written to <out>/results.md and results.csv.
 
-    `vtam eval --checkpoint runs/s2 --trials 20` runs the policy here; `--policy-url ws://gpu-box:8765` uses
-    `vtam serve-policy` elsewhere. On the sim rig the simulator judges each trial; with --rig the operator
-    resets the scene before each trial and labels it after. `vtam eval --results DIR...` only prints the table.
+    `vtam eval --checkpoint runs/s2 --trials 20` serves the policy from a `vtam serve-policy` child process of
+    its own, as the app does (the model's inference stays out of the process that runs the rig's control loop
+    and recorder); `--policy-url ws://gpu-box:8765` uses `vtam serve-policy` elsewhere. On the sim rig the
+    simulator judges each trial; with --rig the operator resets the scene before each trial and labels it
+    after. `vtam eval --results DIR...` only prints the table.
     """
 
     checkpoint: Path | None = None
@@ -51,7 +54,7 @@ class Eval:
     replan_s: float = 1.0
     """How often the policy is asked for a new chunk (it holds 54 actions, 1.8 s)."""
     device: str = "cpu"
-    """With --checkpoint: where the model runs (cpu, cuda, cuda:1)."""
+    """With --checkpoint: where the policy's server process runs the model (cpu, cuda, cuda:1)."""
     denoise_steps: int = 10
     """Denoising steps of the action expert per chunk."""
     results: tuple[Path, ...] = ()
@@ -84,7 +87,7 @@ class Eval:
             return 2
         try:
             rig = RigConfig.from_toml(self.rig) if self.rig is not None else interactive_sim_rig(self.seed)
-            policy = self._policy()
+            policy, release = self._policy()
         except (ConfigError, FileNotFoundError, ValueError, ConnectionError, RuntimeError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
@@ -119,23 +122,38 @@ class Eval:
             print("interrupted: the trial in progress was kept", file=sys.stderr)
             return 130
         finally:
-            close = getattr(policy, "close", None)
-            if close is not None:
-                close()
+            release()
         print()
         print(to_markdown(results(trials_from_folders([self.out]))), end="")
         print(f"tables: {self.out / 'results.md'}, {self.out / 'results.csv'}")
         return 0 if len(done) == self.trials and (console is None or not console.aborted) else 1
 
-    def _policy(self) -> Any:
+    def _policy(self) -> tuple[Any, Callable[[], object]]:
+        """The policy, and how to let it go when the trials are done."""
         if self.policy_url is not None:
             from train.policy import TOKEN_ENV, RemotePolicy
 
-            return RemotePolicy(self.policy_url, token=self.policy_token or os.environ.get(TOKEN_ENV) or None)
-        from train.policy import LocalPolicy
+            token = self.policy_token or os.environ.get(TOKEN_ENV) or None
+            remote = RemotePolicy(self.policy_url, token=token)
+            return remote, remote.close
+        from collect.eval.policy_process import PolicyProcess
+        from train.checkpoints import describe_checkpoint, resolve_checkpoint
 
         assert self.checkpoint is not None
-        return LocalPolicy(self.checkpoint, device=self.device, denoise_steps=self.denoise_steps)
+        # a wrong checkpoint is said at once, before a child spends seconds loading torch
+        stage = describe_checkpoint(self.checkpoint).get("stage")
+        if stage != 2:
+            folder = resolve_checkpoint(self.checkpoint)
+            raise ValueError(f"{folder} is a stage-{stage} checkpoint; a policy needs stage 2")
+        process = PolicyProcess(self.checkpoint, device=self.device, denoise_steps=self.denoise_steps)
+        print(f"loading {self.checkpoint} into a `vtam serve-policy` child on {self.device} ...", flush=True)
+        try:
+            policy = process.start()
+        except BaseException:  # a failed or interrupted load leaves no child behind
+            process.stop()
+            raise
+        print(f"the policy is served by pid {process.pid} at {process.url}", flush=True)
+        return policy, process.stop
 
 
 def _trial_line(result: Any) -> str:

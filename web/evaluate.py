@@ -29,6 +29,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from collect.eval.policy_process import SERVER, PolicyError, PolicyProcess
 from collect.eval.protocol import EVAL_SEED, TERMINAL, LimitCounter, Verdict, trial_extra, trial_notes
 from collect.eval.results import Trial, results, to_markdown, trials_from_folders
 from collect.eval.rollout import Pilot
@@ -37,7 +38,6 @@ from collect.rig import Rig
 from train.checkpoints import CHECKPOINTS
 from train.policy import TOKEN_ENV, RemotePolicy
 from web.paths import check_name, shown
-from web.policy_process import SERVER, PolicyError, PolicyProcess
 from web.record import NotAllowed, RecordSession, Review, Status
 from web.train import ACTIVE, TrainJobs
 
@@ -69,6 +69,7 @@ class TrialStatus:
     figures: str  # the policy's figures (PilotStats.summary())
     latency_ms: float | None  # median chunk latency
     control_hz: float | None  # achieved control rate
+    held_share: float | None  # of the policy's ticks, those the arm held waiting for a chunk (pauses apart)
 
 
 class TrialRun:
@@ -225,6 +226,7 @@ class TrialRun:
             figures=stats.summary(),
             latency_ms=float(np.median(latency)) * 1e3 if latency else None,
             control_hz=stats.control_hz,
+            held_share=stats.held_share,
         )
 
 
@@ -255,6 +257,7 @@ def recovered_trial(extra: dict[str, Any], review: Review) -> TrialStatus | None
         figures="not known: the app was killed before the trial ended",
         latency_ms=None,
         control_hz=None,
+        held_share=None,
     )
 
 

@@ -21,10 +21,11 @@ NO_CHECKPOINT = "no stage-II checkpoint yet: train one in the Train tab"
 
 
 def _figures(trial: TrialStatus) -> str:
-    """The policy's speed in one line: chunk latency (median) and the control rate achieved."""
+    """The policy's speed in one line: chunk latency (median), the control rate achieved, the share held."""
     latency = "-" if trial.latency_ms is None else f"{trial.latency_ms:.0f} ms"
     rate = "-" if trial.control_hz is None else f"{trial.control_hz:.1f} Hz"
-    return f"latency median **{latency}** · control **{rate}**"
+    held = "-" if trial.held_share is None else f"{trial.held_share:.0%}"
+    return f"latency median **{latency}** · control **{rate}** · arm held **{held}** of ticks"
 
 
 class EvaluateTab:

@@ -1,8 +1,12 @@
-"""`vtam serve-policy` as a child of the app: the Evaluate view's policy, with torch kept out of the app's process.
+"""A policy out of the rig's process: `vtam serve-policy` as a child, and its client.
 
-The child serves one checkpoint on a loopback port of its choosing and prints where; the app connects to it with
-`RemotePolicy`. It runs in its own process group (a Ctrl-C meant for the app is not its) and ends when the app
-stops it, or when the app goes away (its standard input closes).
+The app's Evaluate view and `vtam eval --checkpoint` both run the policy this way, so torch stays out of the
+process that runs the rig's devices, control loop and recorder (the model's inference threads no longer compete
+with them for the GIL, and a policy that crashes or runs out of memory takes only its own process down).
+
+The child serves one checkpoint on a loopback port of its choosing and prints where; the parent connects to it
+with `RemotePolicy`. It runs in its own process group (a Ctrl-C meant for the parent is not its) and ends when
+the parent stops it, or when the parent goes away (its standard input closes).
 """
 
 from __future__ import annotations
@@ -43,11 +47,13 @@ class PolicyProcess:
         checkpoint: Path,
         *,
         device: str = "cpu",
+        denoise_steps: int | None = None,
         timeout_s: float = 180.0,
         command: Sequence[str] = SERVER,
     ) -> None:
         self.checkpoint = Path(checkpoint)
         self.device = device
+        self.denoise_steps = denoise_steps  # the action expert's steps per chunk (None: the server's default)
         self.timeout_s = timeout_s
         self.command = tuple(command)
         self.url: str | None = None
@@ -68,7 +74,9 @@ class PolicyProcess:
     def start(self, progress: Callable[[str], None] = lambda _text: None) -> RemotePolicy:
         """Start the child, wait for it to serve, connect. `progress` hears how long it has been loading."""
         argv = [*self.command, "--checkpoint", str(self.checkpoint), "--port", "0", "--device", self.device]
-        argv.append("--exit-with-stdin")  # the pipe closes when the app ends, however it ends
+        if self.denoise_steps is not None:
+            argv += ["--denoise-steps", str(self.denoise_steps)]
+        argv.append("--exit-with-stdin")  # the pipe closes when the parent ends, however it ends
         try:
             self._proc = proc = subprocess.Popen(
                 argv,
@@ -79,7 +87,7 @@ class PolicyProcess:
                 bufsize=1,
                 # on loopback it needs no access token, and this client sends none
                 env={**{k: v for k, v in os.environ.items() if k != TOKEN_ENV}, "PYTHONUNBUFFERED": "1"},
-                start_new_session=True,  # its own process group: a Ctrl-C meant for the app is not its
+                start_new_session=True,  # its own process group: a Ctrl-C meant for the parent is not its
             )
         except OSError as e:
             raise PolicyError(f"cannot load the policy: cannot start {argv[0]}: {e}") from e
