@@ -8,11 +8,17 @@ Per stage it reports the median step time (forward + backward + AdamW), samples/
 max_memory_allocated on a GPU, process RSS on the CPU) and, on a GPU, MFU against the card's bf16 peak
 (dense-training FLOPs ~ 6 x trainable-parameter-equivalent x tokens is too crude for attention, so the
 forward FLOPs are counted with torch.utils.flop_counter and tripled for the backward). Then the latency of
-one policy chunk: the backbone once plus `--denoise-steps` expert steps.
+one policy chunk: the backbone once plus `--denoise-steps` expert steps. For a preset with the learned VAE
+(`cpu`) it first times one step of the VAE's own training (train/autoencoder.py) on each clip length.
+
+    .venv/bin/python -m bench.train_step --preset cpu --steps 10      # the figures the cpu preset was sized by
+
+On a shared machine the medians move with the other load: the load average is printed with them.
 """
 
 from __future__ import annotations
 
+import os
 import statistics
 import time
 from dataclasses import dataclass
@@ -57,13 +63,49 @@ def synthetic_batch(config: TrainConfig, batch: int, device: torch.device) -> di
     return {k: v.to(device) for k, v in out.items()}
 
 
+def autoencoder_steps(config: TrainConfig, steps: int) -> None:
+    """Median time of one training step of the learned VAE, on 1-frame clips and on future-chunk clips."""
+    from train.vae import new_learned_vae
+
+    model = new_learned_vae(config).train()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=config.autoencoder.lr)
+    d, batch = config.data, config.autoencoder.batch_size
+    params = sum(p.numel() for p in model.parameters()) / 1e6
+    for frames in (1, d.future_frames):
+        x = torch.rand(batch, 3, frames, d.height, d.width) * 2 - 1
+        times = []
+        for i in range(steps + 1):
+            t0 = time.perf_counter()
+            posterior = model.encode(x).latent_dist
+            loss = (
+                torch.mean((model.decode(posterior.sample()).sample - x) ** 2) + posterior.kl().mean() * 1e-9
+            )
+            loss.backward()
+            optimizer.step()
+            optimizer.zero_grad(set_to_none=True)
+            if i:
+                times.append(time.perf_counter() - t0)
+        print(
+            f"learned VAE ({params:.2f} M): median step {statistics.median(times) * 1e3:.0f} ms on {batch} clips "
+            f"of {frames} frame(s) at {d.height}x{d.width}",
+            flush=True,
+        )
+
+
 def main(args: Args) -> None:
     config = preset(args.preset)
     cuda = torch.cuda.is_available()
     device = torch.device("cuda" if cuda else "cpu")
     batch = args.batch or config.optim.batch_size
     dtype = torch.bfloat16 if cuda else torch.float32
-    print(f"preset {args.preset}, batch {batch}, {device}, {dtype}")
+    if config.threads and not cuda:
+        torch.set_num_threads(config.threads)  # as `vtam train` runs the preset
+    print(
+        f"preset {args.preset}, batch {batch}, {device}, {dtype}, {torch.get_num_threads()} threads, "
+        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
+    )
+    if config.model.vae == "learned":
+        autoencoder_steps(config, args.steps)
     model = VTAM(config).to(device)
     data = synthetic_batch(config, batch, device)
     proc = psutil.Process()

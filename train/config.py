@@ -55,10 +55,8 @@ class ModelConfig:
     expert_heads: int = 16
     # "ltx": LTX-Video's VAE from --vae-path (32x spatial, 8x temporal); "tiny": randomly initialised, for
     # tests (8x, 4x); "learned": a small VAE trained on the dataset's own frames first (train/autoencoder.py;
-    # 16x, 4x), since no pretrained weights can be downloaded on a machine without a GPU or network
+    # 16x, 4x), since no pretrained weights can be downloaded here
     vae: Literal["ltx", "tiny", "learned"] = "ltx"
-    # widths of the learned VAE's two down blocks (its decoder mirrors them)
-    vae_channels: tuple[int, int] = (64, 128)
     activation_checkpointing: bool = False  # recompute activations in the backward pass (large presets)
 
     @property
@@ -157,6 +155,31 @@ class LossConfig:
 
 
 @dataclass(frozen=True)
+class AutoencoderConfig:
+    """How the "learned" VAE (model.vae = "learned") is trained on the dataset's frames, before stage I."""
+
+    channels: tuple[int, int] = (32, 64)  # widths of its two down blocks; the decoder mirrors them
+    steps: int = 2000  # optimizer steps; half on 1-frame clips (memory frames), half on future-chunk clips
+    batch_size: int = 8  # clips per step, views mixed
+    lr: float = 1e-3
+    kl_weight: float = 1e-4  # KL to N(0, I) against the pixel MSE: keeps the latent space smooth for the flow
+    holdout_episodes: int = 1  # the last episodes, never trained on, measure the reconstruction error
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if (
+            self.steps < 1
+            or self.batch_size < 1
+            or self.lr <= 0
+            or self.kl_weight < 0
+            or self.holdout_episodes < 0
+        ):
+            raise ConfigError(
+                "autoencoder: steps, batch_size >= 1, lr > 0, kl_weight and holdout_episodes >= 0"
+            )
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """`vtam train`: one of the presets, with any field overridden from the command line."""
 
@@ -183,11 +206,16 @@ class TrainConfig:
     mixed_precision: Literal["no", "bf16"] = "bf16"  # bf16 on GPU; CPU runs in fp32
     checkpoint_every: int = 1000
     log_every: int = 10
+    # torch's intra-op CPU threads; 0 = torch's default (one per core). On a 2-core machine shared with other
+    # work, 2 threads measured ~5x slower a step than 1 (bench/train_step.py at load ~6): they spin-wait on
+    # each other whenever one is descheduled
+    threads: int = 0
     deepspeed: Path | None = None  # a DeepSpeed config (ZeRO-2 is shipped as train/deepspeed_zero2.json)
     model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     loss: LossConfig = field(default_factory=LossConfig)
+    autoencoder: AutoencoderConfig = field(default_factory=AutoencoderConfig)  # model.vae = "learned" only
 
     def __post_init__(self) -> None:
         c = self.model.spatial_compression
@@ -210,6 +238,8 @@ class TrainConfig:
             raise ConfigError("cannot --resume and --init at once: resume continues a run, init starts one")
         if self.steps < 1:
             raise ConfigError("steps must be >= 1")
+        if self.threads < 0:
+            raise ConfigError("threads must be >= 0 (0: torch's default)")
         d, loss = self.data, self.loss
         wrong = {
             "none": None,
@@ -275,21 +305,24 @@ def _cpu() -> TrainConfig:
       compression, and the views are 64x64: 4x4 = 16 tokens per latent frame (paper 6x8 = 48), since the step's
       cost is dominated by the token count (3 views x 4 latent frames x 16 = 192 tokens a sample; at 8x the same
       model measured ~4x slower a step);
-    * 4 blocks of 4 x 32 = 128 hidden (paper 28 of 2048), expert 128 wide (paper 512): ~1.6 M parameters per stage;
+    * 4 blocks of 4 x 32 = 128 hidden (paper 28 of 2048), expert 128 wide (paper 512): 1.9 M (stage I) and 1.6 M
+      (stage II) trained parameters, 1800 steps each (paper 50k / 20k);
     * 2 memory frames 15 apart (paper 4, 8 apart): the same ~1 s of history for half the memory tokens;
     * the 5-frame video chunk is strided 13 frames, so it covers 52 of the 54 actions' 1.8 s, as GE-Act pairs
       its video chunk with the action chunk; the action chunk keeps the paper's 54 steps (1.8 s at 30 Hz), long
       enough for a CPU policy's chunk (a few hundred ms) to stream without holding the arm;
     * 32-token captions (paper 128: a task instruction is ~12 T5 tokens), still 4096 wide so a local T5 fits;
     * lr 5e-4 with 200 warm-up steps in both stages (paper 3e-4 / 5e-5 over 1000): a few thousand steps, not 50k;
+    * one torch thread (`threads`), since the 2 cores are shared with the simulator, the app or another run;
     * EMA 0.995 of the weights (the paper names none): it smooths the last few hundred of a short run's steps;
     * colour jitter stays off (the sim's lighting and colours never change, and each jittered copy would
       add a full encode of the camera views to the cache build); no random shift (a cell is 16 px at 64x64).
     """
     return TrainConfig(
         preset="cpu",
-        steps=3000,
+        steps=1800,  # ~0.55-0.7 s a step (stage I / II) measured on the shared 2-core machine: ~20 min each
         mixed_precision="no",
+        threads=1,  # see `threads`: a shared 2-core machine is this preset's home
         checkpoint_every=500,
         log_every=10,
         model=ModelConfig(

@@ -46,7 +46,7 @@ import logging
 import os
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -64,7 +64,11 @@ logger = logging.getLogger(__name__)
 REQUIRED_FPS = 30
 STATE_KEY, ACTION_KEY, FORCE_KEY = "observation.state", "action", "observation.virtual_force"
 NORMALIZED = {"state": STATE_KEY, "action": ACTION_KEY, "force": FORCE_KEY}
-CACHE_FORMAT = 1  # bump when the cache layout or its contents change
+CACHE_FORMAT = 2  # bump when the cache layout or its contents change (2: jittered copies)
+JITTERED_VIEWS = (
+    "front",
+    "wrist",
+)  # colour jitter never touches the tactile view: its colours are its signal
 
 
 def image_key(view: str) -> str:
@@ -358,6 +362,17 @@ def resize_frames(frames: torch.Tensor, height: int, width: int) -> torch.Tensor
     return (x.clamp(0, 1) * 255.0).round().to(torch.uint8)
 
 
+def random_shift(latents: torch.Tensor, cells: int) -> torch.Tensor:
+    """(C, T, h, w) latents shifted by up to `cells` latent cells each way, edge-padded (DrQ's random shift on the
+    latent grid: a random crop that keeps the size), the same shift for every frame."""
+    c, t, h, w = latents.shape
+    padded = F.pad(latents.reshape(c * t, 1, h, w), (cells,) * 4, mode="replicate").reshape(
+        c, t, h + 2 * cells, -1
+    )
+    dy, dx = (int(v) for v in torch.randint(0, 2 * cells + 1, (2,)))
+    return padded[:, :, dy : dy + h, dx : dx + w].contiguous()
+
+
 def to_vae_range(frames: torch.Tensor) -> torch.Tensor:
     """uint8 frames -> float in [-1, 1]."""
     return frames.float() / 127.5 - 1.0
@@ -409,6 +424,7 @@ class LatentCache:
             "size": [d.height, d.width],
             "future_frames": d.future_frames,
             "frame_stride": d.frame_stride,
+            "jitter": [d.jitter_copies, *d.color_jitter] if d.jitter_copies else None,
         }
         self.spec = spec
         self.key = hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:24]
@@ -469,51 +485,43 @@ class LatentCache:
                 shutil.rmtree(other, ignore_errors=True)
 
     def _encode_all(self, out: Path, log: Callable[[str], None] | None) -> None:
-        import pyarrow.parquet as pq
-        from lerobot.datasets.video_utils import decode_video_frames
-
         d, vae, info = self.config.data, self.vae, self.info
         c, s = vae.latent_channels, vae.spatial_compression
         h, w = d.height // s, d.width // s
         tc = vae.latent_frames(d.future_frames)
         n = info.total_frames
-        episodes = pq.read_table(sorted((info.root / "meta" / "episodes").glob("*/*.parquet"))).to_pylist()
-        episodes.sort(key=lambda r: r["episode_index"])
-        timestamps = _numeric_columns(info.root, ["timestamp"])["timestamp"]
         windows = _Windows(self.config, info.fps)
-        video_path = str(json.loads((info.root / "meta" / "info.json").read_text())["video_path"])
         batch = 32
         for view in self.views:
-            key = image_key(view)
-            frame_lat = np.lib.format.open_memmap(out / f"frame_{view}.npy", "w+", np.float16, (n, c, h, w))
-            chunk_lat = np.lib.format.open_memmap(
-                out / f"chunk_{view}.npy", "w+", np.float16, (n, c, tc, h, w)
+            copies = 1 + (d.jitter_copies if view in JITTERED_VIEWS else 0)
+            frame_lat = np.lib.format.open_memmap(
+                out / f"frame_{view}.npy", "w+", np.float16, (copies, n, c, h, w)
             )
-            for ep in episodes:
+            chunk_lat = np.lib.format.open_memmap(
+                out / f"chunk_{view}.npy", "w+", np.float16, (copies, n, c, tc, h, w)
+            )
+            for ep, plain in episode_frames(info, view, d.height, d.width):
                 start, stop = int(ep["dataset_from_index"]), int(ep["dataset_to_index"])
-                path = info.root / video_path.format(
-                    video_key=key,
-                    chunk_index=int(ep[f"videos/{key}/chunk_index"]),
-                    file_index=int(ep[f"videos/{key}/file_index"]),
-                )
-                offset = float(ep[f"videos/{key}/from_timestamp"])
-                # Decode the episode once, sequentially, in slices (bounded memory for the decoder).
-                resized = []
-                for a in range(start, stop, 128):
-                    ts = [offset + float(t) for t in timestamps[a : min(stop, a + 128)]]
-                    frames = decode_video_frames(path, ts, tolerance_s=1e-4, return_uint8=True)
-                    resized.append(resize_frames(frames, d.height, d.width))
-                pixels = torch.cat(resized)  # (E, 3, H, W) uint8, this episode
-                for a in range(0, stop - start, batch):
-                    clips = to_vae_range(pixels[a : a + batch]).unsqueeze(2)  # (b, 3, 1, H, W)
-                    frame_lat[start + a : start + a + len(clips)] = vae.encode(clips)[:, :, 0].numpy()
-                for a in range(start, stop, batch):
-                    starts = range(a, min(stop, a + batch))
-                    rows = np.stack([windows.query("future", t, start, stop)[0] - start for t in starts])
-                    clips = to_vae_range(pixels[torch.from_numpy(rows)]).permute(
-                        0, 2, 1, 3, 4
-                    )  # (b, 3, F, H, W)
-                    chunk_lat[a : a + len(rows)] = vae.encode(clips).numpy()
+                for copy in range(copies):
+                    # copy 0 is the plain view; copy k one colour-jitter draw for the whole episode, so every
+                    # frame a sample reads from it shares that draw (GE-Act draws once per clip)
+                    pixels = (
+                        plain
+                        if copy == 0
+                        else jitter(plain, d.color_jitter, seed=(ep["episode_index"], copy))
+                    )
+                    for a in range(0, stop - start, batch):
+                        clips = to_vae_range(pixels[a : a + batch]).unsqueeze(2)  # (b, 3, 1, H, W)
+                        frame_lat[copy, start + a : start + a + len(clips)] = vae.encode(clips)[
+                            :, :, 0
+                        ].numpy()
+                    for a in range(start, stop, batch):
+                        starts = range(a, min(stop, a + batch))
+                        rows = np.stack([windows.query("future", t, start, stop)[0] - start for t in starts])
+                        clips = to_vae_range(pixels[torch.from_numpy(rows)]).permute(
+                            0, 2, 1, 3, 4
+                        )  # (b, 3, F, H, W)
+                        chunk_lat[copy, a : a + len(rows)] = vae.encode(clips).numpy()
                 if log is not None:
                     log(f"latent cache: {view} episode {ep['episode_index']} ({stop - start} frames)")
             frame_lat.flush()
@@ -521,7 +529,8 @@ class LatentCache:
             del frame_lat, chunk_lat
 
     def array(self, kind: str, view: str) -> np.ndarray:
-        """The memory-mapped latents: kind "frame" (N, C, h, w) or "chunk" (N, C, Tc, h, w), float16."""
+        """The memory-mapped latents: kind "frame" (K, N, C, h, w) or "chunk" (K, N, C, Tc, h, w), float16, where
+        copy 0 of K is the plain view and the others colour-jittered ones (camera views, data.jitter_copies)."""
         name = f"{kind}_{view}"
         if name not in self._arrays:
             self._arrays[name] = np.load(self.dir / f"{name}.npy", mmap_mode="r")
@@ -550,6 +559,50 @@ def _numeric_columns(root: Path, columns: list[str]) -> dict[str, np.ndarray]:
             values = column.to_numpy()
         out[name] = values[order]
     return out
+
+
+def episode_frames(
+    info: DatasetInfo, view: str, height: int, width: int
+) -> Iterator[tuple[dict[str, Any], torch.Tensor]]:
+    """(episode row, its frames (E, 3, height, width) uint8) for every episode of `view`, in episode order.
+
+    Each episode is decoded once, sequentially, in slices (bounded memory for the decoder)."""
+    import pyarrow.parquet as pq
+    from lerobot.datasets.video_utils import decode_video_frames
+
+    episodes = pq.read_table(sorted((info.root / "meta" / "episodes").glob("*/*.parquet"))).to_pylist()
+    episodes.sort(key=lambda r: r["episode_index"])
+    timestamps = _numeric_columns(info.root, ["timestamp"])["timestamp"]
+    video_path = str(json.loads((info.root / "meta" / "info.json").read_text())["video_path"])
+    key = image_key(view)
+    for ep in episodes:
+        start, stop = int(ep["dataset_from_index"]), int(ep["dataset_to_index"])
+        path = info.root / video_path.format(
+            video_key=key,
+            chunk_index=int(ep[f"videos/{key}/chunk_index"]),
+            file_index=int(ep[f"videos/{key}/file_index"]),
+        )
+        offset = float(ep[f"videos/{key}/from_timestamp"])
+        resized = []
+        for a in range(start, stop, 128):
+            ts = [offset + float(t) for t in timestamps[a : min(stop, a + 128)]]
+            frames = decode_video_frames(path, ts, tolerance_s=1e-4, return_uint8=True)
+            resized.append(resize_frames(frames, height, width))
+        yield ep, torch.cat(resized)
+
+
+def jitter(
+    frames: torch.Tensor, strength: tuple[float, float, float, float], *, seed: tuple[int, int]
+) -> torch.Tensor:
+    """(N, 3, H, W) uint8 frames with one colour-jitter draw applied to all of them (torchvision's ColorJitter:
+    brightness, contrast, saturation, hue), drawn from a generator seeded by `seed`: reproducible per cache."""
+    from torchvision.transforms import ColorJitter
+
+    generator = torch.Generator().manual_seed(seed[0] * 1_000_003 + seed[1])
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(torch.randint(0, 2**62, (1,), generator=generator)))
+        # one draw of the factors and their order, applied to the whole stack (N frames as a batch)
+        return ColorJitter(*strength)(frames)
 
 
 # ---- the dataset ------------------------------------------------------------------------------------------
@@ -616,6 +669,8 @@ class TrainingDataset(Dataset[dict[str, torch.Tensor]]):
         per_view = (
             self._cached_latents(index, start, stop, views) if self.cache else self._encoded(index, views)
         )
+        if self.config.data.latent_shift:
+            per_view = {view: random_shift(z, self.config.data.latent_shift) for view, z in per_view.items()}
         state_idx, _ = self.windows.query("state", index, start, stop)
         action_idx, action_pad = self.windows.query("action", index, start, stop)
         caption, caption_mask = self.captions[int(self.task[index])]
@@ -648,10 +703,11 @@ class TrainingDataset(Dataset[dict[str, torch.Tensor]]):
         memory_idx, _ = self.windows.query("memory", index, start, stop)
         out = {}
         for view in views:
-            memory = torch.from_numpy(
-                np.asarray(self.cache.array("frame", view)[memory_idx], dtype=np.float32)
-            )
-            chunk = torch.from_numpy(np.asarray(self.cache.array("chunk", view)[index], dtype=np.float32))
+            frames, chunks = self.cache.array("frame", view), self.cache.array("chunk", view)
+            # one copy for the whole sample (its memory frames and chunk share a jitter draw); a copy per view
+            copy = int(torch.randint(len(frames), ())) if len(frames) > 1 else 0
+            memory = torch.from_numpy(np.asarray(frames[copy, memory_idx], dtype=np.float32))
+            chunk = torch.from_numpy(np.asarray(chunks[copy, index], dtype=np.float32))
             out[view] = torch.cat([memory.permute(1, 0, 2, 3), chunk], dim=1)  # (C, M + Tc, h, w)
         return out
 
@@ -672,7 +728,11 @@ class TrainingDataset(Dataset[dict[str, torch.Tensor]]):
         m = d.memory_frames
         out = {}
         for view in views:
-            pixels = to_vae_range(resize_frames(raw[image_key(view)], d.height, d.width))  # (M + F, 3, H, W)
+            resized = resize_frames(raw[image_key(view)], d.height, d.width)  # (M + F, 3, H, W) uint8
+            if d.jitter_copies and view in JITTERED_VIEWS and torch.rand(()) * (1 + d.jitter_copies) >= 1:
+                # as the cache: plain with probability 1 / (1 + copies), else one draw for the whole window
+                resized = jitter(resized, d.color_jitter, seed=(index, int(torch.randint(2**30, ()))))
+            pixels = to_vae_range(resized)
             clip = pixels.permute(1, 0, 2, 3).unsqueeze(0)  # (1, 3, M + F, H, W)
             memory = self.vae.encode_frames(clip[:, :, :m])[0] if m else None
             chunk = self.vae.encode(clip[:, :, m:])[0]

@@ -10,6 +10,9 @@ A run folder holds `metrics.jsonl` (one JSON object per logged step: step, loss 
 step time, samples/s) and `checkpoints/step_NNNNNN/` with
 
     model.safetensors   the model's weights
+    ema.safetensors     with optim.ema_decay > 0: the moving average of the trained weights, which a policy and
+                        stage II's --init read in place of theirs (`read_checkpoint(..., ema=True)`)
+    vae/                with model.vae = "learned": the VAE the latents came from (train/autoencoder.py)
     config.json         the full TrainConfig, the dataset's normalisation statistics, stage and step
     state.pt            a plain dict of tensors and numbers (optimizer, LR schedule, RNG states, step),
                         loaded with `torch.load(weights_only=True)`: nothing in a checkpoint is code
@@ -46,6 +49,8 @@ from safetensors.torch import load_file, save_file
 from train.checkpoints import CHECKPOINTS, LATEST, resolve_checkpoint
 from train.config import TrainConfig
 
+VAE_FOLDER = "vae"  # in a checkpoint: the learned VAE its latents came from
+
 
 def cache_folder(config: TrainConfig) -> Path:
     """Where the latent and caption caches live: shared by both stages and by every run on the dataset."""
@@ -71,7 +76,7 @@ def config_to_dict(config: TrainConfig) -> dict[str, Any]:
 def config_from_dict(data: dict[str, Any], *, source: Path | None = None) -> TrainConfig:
     """The TrainConfig a checkpoint was trained with. A stage-2 config without its recorded init is given
     `source` (the checkpoint it was read from) so that it validates."""
-    from train.config import DataConfig, LossConfig, ModelConfig, OptimConfig
+    from train.config import AutoencoderConfig, DataConfig, LossConfig, ModelConfig, OptimConfig
 
     optional_paths = ("dataset", "init", "vae_path", "text_encoder", "deepspeed")
 
@@ -89,7 +94,13 @@ def config_from_dict(data: dict[str, Any], *, source: Path | None = None) -> Tra
             kwargs[name] = value
         return cls(**kwargs)
 
-    sub = {"model": ModelConfig, "data": DataConfig, "optim": OptimConfig, "loss": LossConfig}
+    sub = {
+        "model": ModelConfig,
+        "data": DataConfig,
+        "optim": OptimConfig,
+        "loss": LossConfig,
+        "autoencoder": AutoencoderConfig,
+    }
     top = {k: v for k, v in data.items() if k not in sub}
     parts = {k: build(cls, data.get(k, {})) for k, cls in sub.items()}
     if top.get("stage") == 2 and not top.get("init"):
@@ -111,8 +122,11 @@ def save_checkpoint(
     normalizer: dict[str, Any],
     *,
     keep: int = 3,
+    ema: dict[str, torch.Tensor] | None = None,
 ) -> Path:
-    """Write checkpoints/step_NNNNNN atomically (a temp folder renamed into place) and point `latest` at it."""
+    """Write checkpoints/step_NNNNNN atomically (a temp folder renamed into place) and point `latest` at it.
+
+    `ema`: the moving average of the trained weights (by state-dict key), saved beside the weights."""
     root = run / CHECKPOINTS
     root.mkdir(parents=True, exist_ok=True)
     final = root / f"step_{step:06d}"
@@ -121,6 +135,16 @@ def save_checkpoint(
     tmp.mkdir()
     state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
     save_file(state, str(tmp / "model.safetensors"))
+    if ema:
+        save_file({k: v.detach().contiguous().cpu() for k, v in ema.items()}, str(tmp / "ema.safetensors"))
+    if config.model.vae == "learned" and config.vae_path is not None:
+        # the policy needs the very VAE its latents came from, wherever the checkpoint goes (hard links: free)
+        shutil.copytree(
+            config.vae_path,
+            tmp / VAE_FOLDER,
+            copy_function=_link_or_copy,
+            ignore=shutil.ignore_patterns("*.png"),
+        )
     description = {
         "config": config_to_dict(config),
         "normalizer": normalizer,
@@ -172,10 +196,22 @@ def _link_or_copy(source: str, target: str) -> None:
         shutil.copy2(source, target)
 
 
-def read_checkpoint(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    """(weights, description) of a checkpoint folder (safetensors + JSON: nothing is unpickled)."""
+def read_checkpoint(path: Path, *, ema: bool = False) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """(weights, description) of a checkpoint folder (safetensors + JSON: nothing is unpickled).
+
+    `ema`: the moving-average weights where the run kept them (what a policy or a next stage uses); the raw
+    weights are what `--resume` continues from."""
     folder = resolve_checkpoint(path)
-    return load_file(str(folder / "model.safetensors")), json.loads((folder / "config.json").read_text())
+    weights = load_file(str(folder / "model.safetensors"))
+    if ema and (folder / "ema.safetensors").is_file():
+        weights.update(load_file(str(folder / "ema.safetensors")))
+    return weights, json.loads((folder / "config.json").read_text())
+
+
+def checkpoint_vae(path: Path) -> Path | None:
+    """The learned VAE a checkpoint carries (its `vae/` folder), or None."""
+    folder = resolve_checkpoint(path) / VAE_FOLDER
+    return folder if (folder / "config.json").is_file() else None
 
 
 # ---- the loop ---------------------------------------------------------------------------------------------
@@ -222,6 +258,8 @@ def train(config: TrainConfig, *, log: Any = print) -> Path:
         from train.text import inspect_text_encoder
 
         inspect_text_encoder(config.text_encoder, channels=config.model.caption_channels)
+    if config.threads:
+        torch.set_num_threads(config.threads)
     run = config.out
     run.mkdir(parents=True, exist_ok=True)
     plugin = None
@@ -241,6 +279,8 @@ def train(config: TrainConfig, *, log: Any = print) -> Path:
     np.random.seed(config.seed)
     random.seed(config.seed)
 
+    config = _with_learned_vae(config, log)
+    assert config.dataset is not None
     loader, normalizer = build_dataloader(
         config, config.dataset, cache_folder(config), shuffle=True, device=accelerator.device
     )
@@ -260,7 +300,7 @@ def train(config: TrainConfig, *, log: Any = print) -> Path:
 
         log(load_backbone_checkpoint(model, Path(config.init)).summary())
     elif config.init is not None:
-        weights, description = read_checkpoint(config.init)
+        weights, description = read_checkpoint(config.init, ema=True)  # a stage built on the averaged weights
         missing, unexpected = model.load_state_dict(weights, strict=False)
         log(
             f"initialised from {resolve_checkpoint(config.init)} (stage {description.get('stage')}): "
@@ -268,6 +308,7 @@ def train(config: TrainConfig, *, log: Any = print) -> Path:
         )
     model.freeze_for(config.stage)
     params = [p for p in model.trainable_parameters(config.stage) if p.requires_grad]
+    ema = _start_ema(model, config, run if config.resume else None)
     optimizer = torch.optim.AdamW(
         params, lr=config.optim.lr, betas=config.optim.betas, weight_decay=config.optim.weight_decay
     )
@@ -281,6 +322,7 @@ def train(config: TrainConfig, *, log: Any = print) -> Path:
     model, optimizer = accelerator.prepare(model, optimizer)
     if accelerator.num_processes > 1:  # shard the data across processes; one process keeps its own sampler
         loader = accelerator.prepare_data_loader(loader)
+    ema_sources = dict(accelerator.unwrap_model(model).named_parameters())
     loss_fn = model.stage1_loss if config.stage == 1 else model.stage2_loss
     batches = _batches(loader, config.seed, start_step, accelerator.device)
     metrics = _open_metrics(run / "metrics.jsonl")
@@ -304,6 +346,10 @@ def train(config: TrainConfig, *, log: Any = print) -> Path:
             optimizer.step()
             scheduler.step()
             optimizer.zero_grad(set_to_none=True)
+            if ema:
+                with torch.no_grad():
+                    for name, param in ema.items():
+                        param.lerp_(ema_sources[name].detach(), 1.0 - config.optim.ema_decay)
             step += 1
             dt = time.perf_counter() - t0
             bar.update(1)
@@ -330,7 +376,7 @@ def train(config: TrainConfig, *, log: Any = print) -> Path:
                     metrics.flush()
                 bar.set_postfix(loss=f"{record['loss']:.4f}")
             if step % config.checkpoint_every == 0 or step == config.steps:
-                last = _save(accelerator, run, step, model, optimizer, scheduler, config, norm)
+                last = _save(accelerator, run, step, model, optimizer, scheduler, config, norm, ema)
     except KeyboardInterrupt:
         if not stop.requested or stop.forced:
             # out of the middle of a step (a second Ctrl-C): its weights may be half updated; keep the last save
@@ -340,7 +386,7 @@ def train(config: TrainConfig, *, log: Any = print) -> Path:
             raise
         log(f"\ninterrupted after step {step}: saving a checkpoint")
         if step != _step_of(last):  # the step may just have been saved, and the same state need not be again
-            last = _save(accelerator, run, step, model, optimizer, scheduler, config, norm)
+            last = _save(accelerator, run, step, model, optimizer, scheduler, config, norm, ema)
         raise
     finally:
         stop.close()
@@ -401,11 +447,46 @@ def _save(
     scheduler: Any,
     config: TrainConfig,
     norm: dict[str, Any],
+    ema: dict[str, torch.Tensor],
 ) -> Path:
     accelerator.wait_for_everyone()
     if not accelerator.is_main_process:
         return run
-    return save_checkpoint(run, step, accelerator.unwrap_model(model), optimizer, scheduler, config, norm)
+    unwrapped = accelerator.unwrap_model(model)
+    return save_checkpoint(run, step, unwrapped, optimizer, scheduler, config, norm, ema=ema)
+
+
+def _start_ema(model: torch.nn.Module, config: TrainConfig, resume: Path | None) -> dict[str, torch.Tensor]:
+    """The moving average of the trainable weights, by state-dict key ({} without optim.ema_decay): a copy of
+    them at the start, or what the checkpoint being resumed kept."""
+    if config.optim.ema_decay <= 0:
+        return {}
+    ema = {name: p.detach().clone().float() for name, p in model.named_parameters() if p.requires_grad}
+    saved = resolve_checkpoint(resume) / "ema.safetensors" if resume is not None else None
+    if saved is not None and saved.is_file():
+        ema.update({k: v for k, v in load_file(str(saved)).items() if k in ema})
+    return ema
+
+
+def _with_learned_vae(config: TrainConfig, log: Any) -> TrainConfig:
+    """`config` with `vae_path` naming its learned VAE (model.vae = "learned"): the one the run stands on carries
+    (a stage-II --init or a --resume: the latents must stay those its backbone saw), else the dataset's,
+    trained now unless cached (train/autoencoder.py)."""
+    if config.model.vae != "learned" or config.vae_path is not None:
+        return config
+    from train.autoencoder import train_autoencoder
+    from train.data import check_dataset
+
+    stands_on = config.out if config.resume else config.init
+    if stands_on is not None and Path(stands_on).suffix != ".safetensors":
+        carried = checkpoint_vae(Path(stands_on))
+        if carried is not None:
+            log(f"learned VAE: the one {resolve_checkpoint(Path(stands_on))} was trained with")
+            return dataclasses.replace(config, vae_path=carried)
+    assert config.dataset is not None
+    report = train_autoencoder(config, check_dataset(config, config.dataset), cache_folder(config), log=log)
+    log(report.summary())
+    return dataclasses.replace(config, vae_path=report.folder)
 
 
 def _rng_state() -> dict[str, Any]:

@@ -101,17 +101,21 @@ class LocalPolicy:
 
         from train.checkpoints import checkpoint_identity, resolve_checkpoint
         from train.data import CaptionCache, Normalizer
-        from train.loop import config_from_dict, read_checkpoint
+        from train.loop import checkpoint_vae, config_from_dict, read_checkpoint
         from train.model import VTAM
         from train.vae import load_vae
 
         folder = resolve_checkpoint(checkpoint)
-        weights, description = read_checkpoint(folder)
+        weights, description = read_checkpoint(
+            folder, ema=True
+        )  # the averaged weights where the run kept them
         if description.get("stage") != 2:
             raise ValueError(
                 f"{folder} is a stage-{description.get('stage')} checkpoint; a policy needs stage 2"
             )
         config = config_from_dict(description["config"], source=folder)
+        # a learned VAE travels inside the checkpoint; LTX-Video's is named by the caller (or the run's path)
+        vae_path = vae_path or checkpoint_vae(folder)
         if vae_path is not None:
             config = dataclasses.replace(config, vae_path=vae_path)
         self.config = config

@@ -8,6 +8,9 @@
   channels and patch size 2 (~170 k parameters), seeded, so CPU tests are fast and reproducible. Its
   compression is exactly 8x spatial (patch 2 x two 2x down-samplings) and 4x temporal (two 2x), which is
   what `ModelConfig.spatial_compression` / `temporal_compression` promise for "tiny" (checked at load).
+* ``model.vae == "learned"``: the same family with patch size 4 and `autoencoder.channels` wide blocks (16x
+  spatial, 4x temporal), trained on the dataset's own frames by `train.autoencoder` and read from the folder it
+  wrote (`config.vae_path`, a diffusers folder like LTX-Video's).
 
 Latents are normalised with the VAE's own statistics, ``(z - latents_mean) / latents_std``, and are the
 posterior mean (no sampling), so encoding is deterministic and cacheable.
@@ -27,12 +30,12 @@ from train.config import ConfigError, TrainConfig
 TINY_SEED = 0  # the tiny VAE's weights are a pure function of this seed and its config
 
 
-def _tiny_kwargs(latent_channels: int) -> dict[str, Any]:
+def _tiny_kwargs(latent_channels: int, channels: tuple[int, int] = (8, 16), patch: int = 2) -> dict[str, Any]:
     # patch 2 (2x spatially) then two spatio-temporal down blocks (2x each in t, h and w): 8x / 4x.
     return {
         "latent_channels": latent_channels,
-        "block_out_channels": (8, 16),
-        "decoder_block_out_channels": (8, 16),
+        "block_out_channels": channels,
+        "decoder_block_out_channels": channels,
         "layers_per_block": (1, 1, 1),
         "decoder_layers_per_block": (1, 1, 1),
         "spatio_temporal_scaling": (True, True),
@@ -41,9 +44,20 @@ def _tiny_kwargs(latent_channels: int) -> dict[str, Any]:
         "downsample_type": ("conv", "conv"),
         "upsample_residual": (False, False),
         "upsample_factor": (1, 1),
-        "patch_size": 2,
+        "patch_size": patch,
         "patch_size_t": 1,
     }
+
+
+def new_learned_vae(config: TrainConfig) -> Any:
+    """An untrained "learned" VAE (patch 4 then two 2x blocks: 16x spatial, 4x temporal), seeded."""
+    from diffusers import AutoencoderKLLTXVideo
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(config.autoencoder.seed)
+        return AutoencoderKLLTXVideo(
+            **_tiny_kwargs(config.model.latent_channels, config.autoencoder.channels, patch=4)
+        )
 
 
 class VideoVAE:
@@ -129,6 +143,11 @@ def load_vae(config: TrainConfig) -> VideoVAE:
         vae = VideoVAE(model, description={"kind": "tiny", "seed": TINY_SEED})
     else:
         path = config.vae_path
+        if path is None and model_config.vae == "learned":
+            raise ConfigError(
+                "model.vae = 'learned' needs the VAE trained on this dataset: `vtam train` trains it first "
+                "(or `vtam train-vae --preset NAME --dataset DATA`), or pass --vae-path to the folder it wrote"
+            )
         if path is None:
             raise ConfigError(
                 "model.vae = 'ltx' needs --vae-path: a local diffusers folder holding LTX-Video's VAE "
@@ -150,7 +169,7 @@ def load_vae(config: TrainConfig) -> VideoVAE:
                 f"cannot load AutoencoderKLLTXVideo from {path}: {e}; the folder should contain config.json "
                 "and diffusion_pytorch_model.safetensors"
             ) from e
-        vae = VideoVAE(model, description={"kind": "ltx", "path": str(path.resolve())})
+        vae = VideoVAE(model, description={"kind": model_config.vae, "path": str(path.resolve())})
     if (vae.spatial_compression, vae.temporal_compression) != (
         model_config.spatial_compression,
         model_config.temporal_compression,

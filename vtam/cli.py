@@ -370,12 +370,22 @@ class Train:
     """One of the paper's ablations applied to the preset: none, vision-only, late-fusion, no-force-reg."""
 
 
-def train_main(args: list[str]) -> int:
-    """`vtam train`: the preset named by --preset supplies the defaults every other option overrides."""
-    from train.config import PRESETS, ConfigError, preset, stage_defaults, with_ablation
+@dataclass
+class TrainVae:
+    """Train the learned VAE (presets with model.vae = "learned", e.g. cpu) on a dataset's own frames, before
+    stage 1: `vtam train-vae --preset cpu --dataset PATH`. Cached beside the dataset (`vtam train` reuses it,
+    and trains it itself when missing); prints the held-out reconstruction error and where the PNGs are."""
+
+    preset: str = "cpu"
+    """The named configuration to start from (its data and autoencoder fields apply)."""
+
+
+def _train_config(args: list[str], command: str) -> Any:
+    """The TrainConfig of `vtam train`-style arguments, or an exit status after printing the error."""
+    from train.config import PRESETS, ConfigError, TrainConfig, preset, stage_defaults, with_ablation
 
     # --preset and --ablation pick the defaults, so they are read before tyro parses the rest against them
-    chosen = {"--preset": "paper", "--ablation": "none"}
+    chosen = {"--preset": "paper" if command == "train" else "cpu", "--ablation": "none"}
     rest: list[str] = []
     it = iter(args)
     for arg in it:
@@ -388,16 +398,20 @@ def train_main(args: list[str]) -> int:
     if name not in PRESETS:
         print(f"error: unknown preset {name!r}; choose one of {', '.join(PRESETS)}", file=sys.stderr)
         return 2
-    from train.config import TrainConfig
-
     try:
         default = with_ablation(preset(name), ablation) if ablation != "none" else preset(name)
-        prog = f"vtam train --preset {name}" + (f" --ablation {ablation}" if ablation != "none" else "")
-        config = tyro.cli(TrainConfig, default=default, args=rest, prog=prog)
-        config = stage_defaults(config)
+        prog = f"vtam {command} --preset {name}" + (f" --ablation {ablation}" if ablation != "none" else "")
+        return stage_defaults(tyro.cli(TrainConfig, default=default, args=rest, prog=prog))
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+
+
+def train_main(args: list[str]) -> int:
+    """`vtam train`: the preset named by --preset supplies the defaults every other option overrides."""
+    config = _train_config(args, "train")
+    if isinstance(config, int):
+        return config
     from train.loop import train
 
     try:
@@ -409,6 +423,37 @@ def train_main(args: list[str]) -> int:
         print("interrupted (the line above says what was saved); continue with --resume", file=sys.stderr)
         return 130
     print(f"done: {last}")
+    return 0
+
+
+def train_vae_main(args: list[str]) -> int:
+    """`vtam train-vae`: train (or find) the learned VAE of a dataset and report its reconstruction error."""
+    config = _train_config(args, "train-vae")
+    if isinstance(config, int):
+        return config
+    if config.model.vae != "learned":
+        print(
+            f"error: preset {config.preset!r} uses the {config.model.vae!r} VAE; train-vae trains the learned one "
+            "(--preset cpu, or --model.vae learned)",
+            file=sys.stderr,
+        )
+        return 2
+    if config.dataset is None:
+        print("error: name the dataset: --dataset PATH (made by `vtam convert`)", file=sys.stderr)
+        return 2
+    from train.autoencoder import train_autoencoder
+    from train.data import check_dataset
+    from train.loop import cache_folder
+
+    try:
+        report = train_autoencoder(
+            config, check_dataset(config, config.dataset), cache_folder(config), log=print
+        )
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(report.summary())
+    print(f"reconstructions (originals above, reconstructions below): {report.folder}/reconstruction_*.png")
     return 0
 
 
