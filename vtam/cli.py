@@ -14,7 +14,7 @@ import secrets
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import tyro
 
@@ -464,6 +464,7 @@ Command = (
     | Annotated[Episodes, tyro.conf.subcommand("episodes")]
     | Annotated[View, tyro.conf.subcommand("view")]
     | Annotated[Train, tyro.conf.subcommand("train")]
+    | Annotated[TrainVae, tyro.conf.subcommand("train-vae")]
     | Annotated[Doctor, tyro.conf.subcommand("doctor")]
     | Annotated[Eval, tyro.conf.subcommand("eval")]
     | Annotated[ServePolicy, tyro.conf.subcommand("serve-policy")]
@@ -474,6 +475,8 @@ def main(argv: list[str] | None = None) -> None:
     args = sys.argv[1:] if argv is None else argv
     if args[:1] == ["train"]:
         sys.exit(train_main(args[1:]))
+    if args[:1] == ["train-vae"]:
+        sys.exit(train_vae_main(args[1:]))
     command: App | Record | Convert | Episodes | View | Doctor | Eval | ServePolicy
     command = tyro.cli(Command, args=args, prog="vtam")  # type: ignore[assignment]
     sys.exit(command.run())
