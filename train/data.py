@@ -16,9 +16,13 @@ Latent cache (design). "Training must not wait on video decoding", and on one GP
 transformer's data wants, so everything visual is precomputed once per (dataset fingerprint, VAE fingerprint,
 views, resolution, future_frames, frame_stride) under ``cache_dir/latents/<key>/``:
 
-* ``frame_<view>.npy``: (N, C, h, w) float16, the 1-frame-clip latent of every frame (memory frames);
-* ``chunk_<view>.npy``: (N, C, Tc, h, w) float16, the latent of the future chunk that starts at every frame
+* ``frame_<view>.npy``: (K, N, C, h, w) float16, the 1-frame-clip latent of every frame (memory frames);
+* ``chunk_<view>.npy``: (K, N, C, Tc, h, w) float16, the latent of the future chunk that starts at every frame
   (its frames clamped to the episode, exactly the frames lerobot's window gives).
+
+K is 1 + ``data.jitter_copies`` for the camera views and 1 for the tactile one: copy 0 is the plain view, the
+others are colour-jittered (one draw per episode and copy, so a sample's frames share it), and each sample reads
+one copy at random (augmentation without a VAE pass per sample).
 
 Encoding chunks on the fly from cached resized frames was rejected: it puts a VAE forward pass per view in
 every sample (CPU dataloader workers cannot afford LTX's VAE) and resized uint8 frames are larger than the
