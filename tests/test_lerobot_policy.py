@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -24,6 +25,7 @@ from collect.config import RigConfig, SimCameraConfig, SimTactileConfig
 from collect.devices import ArmState, Frame, GripperState, Stamp, TeleopCommand
 from collect.eval.rollout import Pilot, observation_state
 from collect.kinematics import HOME_JOINTS, tcp_pose
+from collect.recorder.episode import read_sidecar
 from collect.recorder.recorder import RecorderSettings
 from collect.session import SessionPlan, record_episodes
 from dataset.convert import ConvertOptions, convert
@@ -512,3 +514,37 @@ def test_a_policy_naming_imagenet_backbone_weights_loads_offline_from_its_own(
     assert not torch_home.exists()
     obs = observation(policy.spec)
     np.testing.assert_allclose(policy.predict(obs).action, act.predict(obs).action, rtol=1e-5, atol=1e-6)
+
+
+def test_vtam_eval_scores_a_lerobot_policy_on_the_sim_rig_through_the_same_trial_loop(
+    act_run: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "eval"
+    args = [
+        "--lerobot-policy",
+        str(act_run),
+        "--out",
+        str(out),
+        "--trials",
+        "1",
+        "--seconds",
+        "3",
+        "--label",
+        "act",
+    ]
+    run = subprocess.run(
+        [sys.executable, "-m", "vtam", "eval", *args],
+        capture_output=True,
+        text=True,
+        timeout=280,
+        env={k: v for k, v in os.environ.items() if k != "VTAM_POLICY_TOKEN"},
+    )
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    assert "into a `vtam serve-policy` child" in run.stdout  # out of the rig's process, as a VTAM checkpoint
+    (mcap,) = out.glob("*.mcap")
+    sidecar = read_sidecar(mcap)
+    assert sidecar is not None
+    extra = sidecar["episode"]["extra"]
+    assert (extra["kind"], extra["checkpoint"], extra["label"]) == ("eval", "act:chip_act/000002", "act")
+    assert re.search(r"\[eval\] \d+ chunks", sidecar["outcome"]["notes"])
+    assert "act:chip_act/000002 (act)" in (out / "results.md").read_text().splitlines()[0]

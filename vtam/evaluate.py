@@ -30,6 +30,10 @@ class Eval:
 
     checkpoint: Path | None = None
     """A stage-II checkpoint: a run folder (its latest checkpoint) or one checkpoints/step_N folder."""
+    lerobot_policy: Path | None = None
+    """Instead of --checkpoint: a policy saved by lerobot (ACT, Diffusion, ...: its pretrained_model/ folder, or
+    the lerobot-train output folder for its last checkpoint), served the same way, with its own pre- and
+    post-processors, so it is scored on the same rig and protocol as a VTAM checkpoint."""
     policy_url: str | None = None
     """Instead of --checkpoint: the websocket URL of a policy server (`vtam serve-policy`)."""
     policy_token: str | None = None
@@ -79,8 +83,11 @@ class Eval:
                 return 1
             print(to_markdown(rows), end="")
             return 0
-        if (self.checkpoint is None) == (self.policy_url is None):
-            print("error: name a policy: --checkpoint PATH or --policy-url ws://HOST:PORT", file=sys.stderr)
+        if sum(p is not None for p in (self.checkpoint, self.lerobot_policy, self.policy_url)) != 1:
+            print(
+                "error: name one policy: --checkpoint RUN, --lerobot-policy PATH or --policy-url ws://HOST:PORT",
+                file=sys.stderr,
+            )
             return 2
         if self.trials < 1 or self.seconds <= 0 or self.replan_s <= 0:
             print("error: --trials must be >= 1, --seconds and --replan-s > 0", file=sys.stderr)
@@ -139,14 +146,22 @@ class Eval:
         from collect.eval.policy_process import PolicyProcess
         from train.checkpoints import describe_checkpoint, resolve_checkpoint
 
-        assert self.checkpoint is not None
-        # a wrong checkpoint is said at once, before a child spends seconds loading torch
-        stage = describe_checkpoint(self.checkpoint).get("stage")
-        if stage != 2:
-            folder = resolve_checkpoint(self.checkpoint)
-            raise ValueError(f"{folder} is a stage-{stage} checkpoint; a policy needs stage 2")
-        process = PolicyProcess(self.checkpoint, device=self.device, denoise_steps=self.denoise_steps)
-        print(f"loading {self.checkpoint} into a `vtam serve-policy` child on {self.device} ...", flush=True)
+        # a wrong checkpoint or folder is said at once, before a child spends seconds loading torch
+        if self.lerobot_policy is not None:
+            from train.lerobot_policy import resolve_pretrained
+
+            resolve_pretrained(self.lerobot_policy)
+            process = PolicyProcess(self.lerobot_policy, device=self.device, lerobot=True)
+        else:
+            assert self.checkpoint is not None
+            stage = describe_checkpoint(self.checkpoint).get("stage")
+            if stage != 2:
+                folder = resolve_checkpoint(self.checkpoint)
+                raise ValueError(f"{folder} is a stage-{stage} checkpoint; a policy needs stage 2")
+            process = PolicyProcess(self.checkpoint, device=self.device, denoise_steps=self.denoise_steps)
+        print(
+            f"loading {process.checkpoint} into a `vtam serve-policy` child on {self.device} ...", flush=True
+        )
         try:
             policy = process.start()
         except BaseException:  # a failed or interrupted load leaves no child behind

@@ -50,8 +50,10 @@ class PolicyProcess:
         denoise_steps: int | None = None,
         timeout_s: float = 180.0,
         command: Sequence[str] = SERVER,
+        lerobot: bool = False,
     ) -> None:
         self.checkpoint = Path(checkpoint)
+        self.lerobot = lerobot  # `checkpoint` is a policy saved by lerobot (serve-policy --lerobot-policy)
         self.device = device
         self.denoise_steps = denoise_steps  # the action expert's steps per chunk (None: the server's default)
         self.timeout_s = timeout_s
@@ -73,8 +75,9 @@ class PolicyProcess:
 
     def start(self, progress: Callable[[str], None] = lambda _text: None) -> RemotePolicy:
         """Start the child, wait for it to serve, connect. `progress` hears how long it has been loading."""
-        argv = [*self.command, "--checkpoint", str(self.checkpoint), "--port", "0", "--device", self.device]
-        if self.denoise_steps is not None:
+        flag = "--lerobot-policy" if self.lerobot else "--checkpoint"
+        argv = [*self.command, flag, str(self.checkpoint), "--port", "0", "--device", self.device]
+        if self.denoise_steps is not None and not self.lerobot:
             argv += ["--denoise-steps", str(self.denoise_steps)]
         argv.append("--exit-with-stdin")  # the pipe closes when the parent ends, however it ends
         try:
