@@ -159,6 +159,10 @@ class TargetTeleop:
         """The sim's verdict so far ("success", "crushed", "dropped" or None; always None on a real rig)."""
         return None if self._scripted is None else self._scripted.world.task_outcome()
 
+    def undecided_why(self) -> str | None:
+        """On the sim, why an undecided episode failed ("never grasped", "not placed"); None on a real rig."""
+        return None if self._scripted is None else self._scripted.undecided_why()
+
     @property
     def phase(self) -> str:
         return self._scripted.phase if (self._scripted is not None and self._autopilot) else ""

@@ -288,7 +288,7 @@ def test_trials_on_the_sim_rig_are_recorded_as_evaluation_episodes(tmp_path: Pat
     assert sidecar is not None
     extra = sidecar["episode"]["extra"]
     assert extra["kind"] == "eval" and extra["checkpoint"] == "still/step_000000" and extra["seed"] == "7"
-    assert "sim: not placed in time" in sidecar["outcome"]["notes"]
+    assert "sim: never grasped" in sidecar["outcome"]["notes"]
     (row,) = results(trials_from_folders([out]))
     assert (row.checkpoint, row.successes, row.trials) == ("still/step_000000 (still)", 0, 2)
     assert "0/2" in (out / "results.md").read_text()

@@ -131,7 +131,7 @@ def test_a_trial_records_to_its_time_limit_and_scores_when_kept(
         assert review.stop_reason == "completed" and review.duration_s >= 3.9
         assert "time limit (4 s) reached" in review.notes
         assert re.search(r"\[eval\] \d+ chunks.*latency median \d+ ms .*control \d+\.\d Hz", review.notes)
-        assert review.notes.endswith("sim: not placed in time")
+        assert review.notes.endswith("sim: never grasped")
         assert review.sim_success is False and review.success is False  # prefilled from the sim
         assert status.trial.latency_ms is not None and status.trial.control_hz == pytest.approx(30, rel=0.2)
         assert policy.calls >= 1 and any(c.source == "policy" for c in sent)

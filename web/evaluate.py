@@ -30,7 +30,15 @@ from typing import Any, Literal
 import numpy as np
 
 from collect.eval.policy_process import SERVER, PolicyError, PolicyProcess
-from collect.eval.protocol import EVAL_SEED, TERMINAL, LimitCounter, Verdict, trial_extra, trial_notes
+from collect.eval.protocol import (
+    EVAL_SEED,
+    TERMINAL,
+    LimitCounter,
+    Verdict,
+    sim_says,
+    trial_extra,
+    trial_notes,
+)
 from collect.eval.results import Trial, results, to_markdown, trials_from_folders
 from collect.eval.rollout import Pilot
 from collect.recorder.episode import Outcome
@@ -199,7 +207,7 @@ class TrialRun:
         notes = [outcome.notes]
         if self._taken_over_s is not None:
             notes.append(f"[eval] taken over by the operator at {self._taken_over_s:.1f} s")
-        notes.append(trial_notes(self.pilot.stats, self.limits.count, self.verdict, sim=self.sim))
+        notes.append(trial_notes(self.pilot.stats, self.limits.count, sim_says(self._judge, self.verdict)))
         return replace(outcome, notes="\n".join(n for n in notes if n))
 
     # ---- any thread -------------------------------------------------------------------------------------------

@@ -301,7 +301,7 @@ def _trial(
     if verdict is not None and decided is None:
         decided = verdict.task_outcome()
     stats = pilot.stats
-    summary = trial_notes(stats, limited.count, decided, sim=verdict is not None)
+    summary = trial_notes(stats, limited.count, sim_says(verdict, decided))
     if control.taken_over:
         summary += "; the operator took over"
     notes = "\n".join(n for n in (notes, summary) if n)
@@ -325,11 +325,22 @@ def trial_extra(
     return extra
 
 
-def trial_notes(stats: PilotStats, limited: int, verdict: str | None, *, sim: bool) -> str:
+def sim_says(judge: Verdict | None, verdict: str | None) -> str | None:
+    """What the sim says of a trial, in the notes' words: its verdict, or why an undecided trial failed ("never
+    grasped", "not placed in time"); None without a judge (a real rig: the operator labels)."""
+    if judge is None:
+        return None
+    if verdict:
+        return verdict
+    why = getattr(judge, "undecided_why", None)
+    return "never grasped" if callable(why) and why() == "never grasped" else "not placed in time"
+
+
+def trial_notes(stats: PilotStats, limited: int, sim: str | None) -> str:
     """The line every trial's outcome notes end with: the policy's figures (the held share among them), how
-    many of its actions the arm's limits changed, and the sim's verdict."""
+    many of its actions the arm's limits changed, and what the sim says (`sim_says`)."""
     summary = f"[eval] {stats.summary()}; {limited}/{stats.ticks} actions limited by the arm's safety limits"
-    return summary + (f"; sim: {verdict or 'not placed in time'}" if sim else "")
+    return summary + (f"; sim: {sim}" if sim else "")
 
 
 class LimitCounter:

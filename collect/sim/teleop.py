@@ -189,6 +189,10 @@ class ScriptedTeleop:
         """The sim's verdict so far: "success", "crushed", "dropped", or None while undecided."""
         return self.world.task_outcome()
 
+    def undecided_why(self) -> str:
+        """For an episode that ended undecided: "never grasped" or "not placed" (collect.sim.world)."""
+        return self.world.undecided_why()
+
 
 def simulate(
     seconds: float,

@@ -80,6 +80,7 @@ class SimWorld:
         self._tcp_velocity = np.zeros(3)
         self._tcp_accel = np.zeros(3)
         self._crushed = False
+        self._ever_grasped = False  # the fingers held the chip at some step of this episode
         self._dropped = False  # the chip slipped out of the fingers and fell off the plate
         self._regrip_blocked = False  # a slipped chip slides along the pads: no hold until the fingers open
         self._halted = False
@@ -116,6 +117,11 @@ class SimWorld:
         the step it happens until the next `place_scene` (terminal failures), "success" while the chip rests
         released and intact on the plate, None while undecided."""
         return self._snapshot.outcome
+
+    def undecided_why(self) -> str:
+        """Why an episode without a verdict failed, from ground truth: the chip was "never grasped", or it was
+        held at some point but "not placed" (it slipped back onto the table, or time ran out on the way)."""
+        return "not placed" if self._ever_grasped else "never grasped"
 
     def wait_for_step(self, after_ns: int, timeout_s: float) -> WorldSnapshot | None:
         """Block until a physics step newer than `after_ns` is published; None on timeout."""
@@ -178,7 +184,7 @@ class SimWorld:
             self._velocities = np.zeros(6)
             self._gripper = self._gripper_target = self._motor = GRIPPER_OPEN
             self._grasp_offset = None
-            self._crushed = self._dropped = self._regrip_blocked = False
+            self._crushed = self._dropped = self._regrip_blocked = self._ever_grasped = False
             self._chip = transform(rot_z(yaw), [chip_xy[0], chip_xy[1], CHIP_SIZE[2] / 2])
             self._plate = np.array([plate_xy[0], plate_xy[1], 0.0])
             self._halted = False
@@ -223,6 +229,7 @@ class SimWorld:
             self._gripper = width_units
             if not held:
                 self._grasp_offset = np.linalg.inv(tcp) @ self._chip
+                self._ever_grasped = True
                 held = True
         if held and self._gripper_target > _or(width_units, self._gripper) + 10.0:
             self._release(tcp)
