@@ -71,8 +71,13 @@ ABLATION: dict[Variant, str | None] = {
 @dataclass
 class Args:
     work: Path = Path("runs/closed-loop")  # everything the bench makes; rerun with the same --work to resume
-    tasks: tuple[str, ...] = ("pick_place_chip", "pick_place_chip_fragile")  # task variants (collect.sim.tasks)
-    only: tuple[str, ...] = ()  # model variants to run (vtam, vision-only, late-fusion, no-force-reg); all if empty
+    tasks: tuple[str, ...] = (
+        "pick_place_chip",
+        "pick_place_chip_fragile",
+    )  # task variants (collect.sim.tasks)
+    only: tuple[
+        str, ...
+    ] = ()  # model variants to run (vtam, vision-only, late-fusion, no-force-reg); all if empty
     demos: int = 50  # per task variant
     demo_seconds: float = 40.0  # the longest a demo may take (it ends 1 s after the sim's verdict)
     trials: int = 20  # per task variant and model variant
@@ -85,6 +90,11 @@ class Args:
     device: str = "cpu"  # where the policies run during evaluation
     quick: bool = False  # a configuration that runs in under 30 minutes: few demos, trials and minutes
     train_args: tuple[str, ...] = ()  # extra `vtam train` options for every stage (e.g. --optim.batch-size 8)
+    act: bool = (
+        True  # the peer: lerobot's ACT, trained by lerobot-train on the same dataset for VTAM's two stages'
+    )
+    # wall time, driven through the same protocol (`vtam eval --lerobot-policy`)
+    act_args: tuple[str, ...] = ("--batch_size=8", "--policy.chunk_size=54", "--policy.n_action_steps=54")
     # `vtam convert` options: a gap (the sim starved on a busy machine) drops its span, not the whole demo
     convert_args: tuple[str, ...] = ("--on-gap", "drop-span")
 
@@ -92,9 +102,9 @@ class Args:
         unknown = [t for t in self.tasks if t not in SIM_TASKS]
         if unknown or not self.tasks:
             raise SystemExit(f"error: unknown task {unknown}; the sim models {', '.join(SIM_TASKS)}")
-        bad = [v for v in self.only if v not in VARIANTS]
+        bad = [v for v in self.only if v not in (*VARIANTS, "act")]
         if bad:
-            raise SystemExit(f"error: unknown variant {bad}; choose from {', '.join(VARIANTS)}")
+            raise SystemExit(f"error: unknown variant {bad}; choose from {', '.join(VARIANTS)}, act")
         if self.quick:
             self.demos, self.trials, self.minutes_per_stage = min(self.demos, 6), min(self.trials, 3), 2.0
         if self.demos < 1 or self.trials < 1 or self.minutes_per_stage <= 0:
@@ -103,6 +113,10 @@ class Args:
     @property
     def variants(self) -> tuple[Variant, ...]:
         return tuple(v for v in VARIANTS if not self.only or v in self.only)
+
+    @property
+    def run_act(self) -> bool:
+        return self.act and (not self.only or "act" in self.only)
 
 
 @dataclass
@@ -139,7 +153,9 @@ def run(cmd: list[str], log: Path) -> None:
         done = subprocess.run(cmd, stdout=out, stderr=subprocess.STDOUT, check=False)
     if done.returncode != 0:
         tail = log.read_text().splitlines()[-15:]
-        raise SystemExit(f"error: {' '.join(cmd[2:4])} failed ({done.returncode}); see {log}:\n" + "\n".join(tail))
+        raise SystemExit(
+            f"error: {' '.join(cmd[2:4])} failed ({done.returncode}); see {log}:\n" + "\n".join(tail)
+        )
 
 
 # ---- 1. demos ------------------------------------------------------------------------------------------------
@@ -287,6 +303,76 @@ def train_stage(args: Args, variant: Variant, stage: int) -> StageRecord:
     return record
 
 
+def train_act(args: Args) -> StageRecord:
+    """lerobot-train's ACT on the bench's dataset for as long as VTAM's two stages together, saving every
+    `save_freq` steps; stopped at the deadline (the newest saved checkpoint counts), resumed with lerobot's own
+    --resume after an interruption."""
+    out = args.work / "runs" / "act"
+    done = out / "bench-stage.json"
+    if done.is_file():
+        record = StageRecord(**json.loads(done.read_text()))
+        if (Path(record.checkpoint) / "model.safetensors").is_file():
+            return record
+    spent_path = out.parent / "act-spent.json"
+    spent = json.loads(spent_path.read_text())["wall_s"] if spent_path.is_file() else 0.0
+    budget = 2 * args.minutes_per_stage * 60.0 - spent
+    last = out / "checkpoints" / "last" / "pretrained_model"
+    lerobot_train = str(Path(sys.executable).parent / "lerobot-train")
+    if (last / "train_config.json").is_file():
+        cmd = [lerobot_train, "--resume=true", f"--config_path={last / 'train_config.json'}"]
+    else:
+        cmd = [
+            lerobot_train,
+            "--dataset.repo_id=local/demos",
+            f"--dataset.root={dataset_path(args)}",
+            "--policy.type=act",
+            "--policy.device=cpu",
+            "--policy.push_to_hub=false",
+            "--policy.pretrained_backbone_weights=null",  # no ImageNet weights can be downloaded here
+            "--num_workers=0",
+            f"--steps={args.steps}",
+            "--save_freq=100",
+            "--log_freq=10",
+            "--wandb.enable=false",
+            f"--output_dir={out}",
+            *args.act_args,
+        ]
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_LEROBOT_HOME": str(args.work / "hf")}
+    log = args.work / "logs" / "train-act.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    stopped_by = "steps"
+    t0 = time.monotonic()
+    with (
+        log.open("a") as output,
+        tqdm(total=round(budget), desc="train act (lerobot-train)", unit="s") as bar,
+    ):
+        output.write(f"$ {' '.join(cmd)}\n")
+        output.flush()
+        child = subprocess.Popen(
+            cmd, stdout=output, stderr=subprocess.STDOUT, env=env, start_new_session=True
+        )
+        stopping = False
+        while child.poll() is None:
+            time.sleep(2.0)
+            elapsed = time.monotonic() - t0
+            bar.n = min(round(elapsed), bar.total)
+            bar.refresh()
+            if elapsed >= budget and not stopping:
+                os.killpg(child.pid, signal.SIGTERM)
+                stopping, stopped_by = True, "time"
+    wall = spent + time.monotonic() - t0
+    write_json_atomic(spent_path, {"wall_s": wall})
+    saved = sorted(p for p in (out / "checkpoints").glob("[0-9]*") if (p / "pretrained_model").is_dir())
+    if not saved or (child.returncode != 0 and not stopping):
+        tail = "\n".join(log.read_text().splitlines()[-15:])
+        raise SystemExit(
+            f"error: lerobot-train failed ({child.returncode}) or saved nothing; see {log}:\n{tail}"
+        )
+    record = StageRecord(str(saved[-1] / "pretrained_model"), int(saved[-1].name), wall, stopped_by)
+    write_json_atomic(done, asdict(record))
+    return record
+
+
 # ---- 4. eval -------------------------------------------------------------------------------------------------
 def eval_dir(args: Args, task: str, variant: str) -> Path:
     return args.work / "eval" / task / variant
@@ -302,7 +388,7 @@ def trial_sidecars(folder: Path) -> list[dict[str, object]]:
     return out
 
 
-def evaluate(args: Args, task: str, variant: str, checkpoint: str) -> None:
+def evaluate(args: Args, task: str, variant: str, checkpoint: str, *, lerobot: bool = False) -> None:
     folder = eval_dir(args, task, variant)
     have = len(trial_sidecars(folder))
     if have >= args.trials:
@@ -311,7 +397,7 @@ def evaluate(args: Args, task: str, variant: str, checkpoint: str) -> None:
         run(
             vtam(
                 "eval",
-                "--checkpoint",
+                "--lerobot-policy" if lerobot else "--checkpoint",
                 checkpoint,
                 "--out",
                 str(folder),
@@ -388,12 +474,12 @@ def tables(args: Args, stages: dict[tuple[str, int], StageRecord], cells: list[C
     ]
     rows = io.StringIO()
     writer = csv.writer(rows)
+    header = ["task", "model", "successes", "trials", "wilson_low", "wilson_high", "failures"]
     writer.writerow(
-        ["task", "model", "successes", "trials", "wilson_low", "wilson_high", "failures", "stage1_steps"]
-        + ["stage1_wall_s", "stage2_steps", "stage2_wall_s", "latency_ms", "held_pct"]
+        [*header, "stage1_steps", "stage1_wall_s", "stage2_steps", "stage2_wall_s", "latency_ms", "held"]
     )
     for c in cells:
-        s1 = stages.get((STAGE1_OF[c.variant], 1))  # type: ignore[index]
+        s1 = stages.get((STAGE1_OF[c.variant], 1)) if c.variant in STAGE1_OF else None
         s2 = stages.get((c.variant, 2))
         causes = ", ".join(f"{n} {k}" for k, n in Counter(c.causes).most_common()) or "none"
 
@@ -406,10 +492,15 @@ def tables(args: Args, stages: dict[tuple[str, int], StageRecord], cells: list[C
             f"| {c.task} | {c.variant} | {rate(c)} | {causes} | {stage(s1)} | {stage(s2)} | {latency} | {held} |"
         )
         lo, hi = wilson_interval(c.successes, c.trials) if c.trials else (0.0, 0.0)
+        stage_cells: list[object] = [s1.steps if s1 else "", f"{s1.wall_s:.0f}" if s1 else ""]
+        stage_cells += [
+            s2.steps if s2 else "",
+            f"{s2.wall_s:.0f}" if s2 else "",
+            c.latency_ms or "",
+            c.held or "",
+        ]
         writer.writerow(
-            [c.task, c.variant, c.successes, c.trials, f"{lo:.3f}", f"{hi:.3f}", causes]
-            + [s1.steps if s1 else "", f"{s1.wall_s:.0f}" if s1 else "", s2.steps if s2 else ""]
-            + [f"{s2.wall_s:.0f}" if s2 else "", c.latency_ms or "", c.held or ""]
+            [c.task, c.variant, c.successes, c.trials, f"{lo:.3f}", f"{hi:.3f}", causes, *stage_cells]
         )
     return "\n".join(lines) + "\n", rows.getvalue()
 
@@ -431,6 +522,11 @@ def main(args: Args) -> int:
         for task in args.tasks:
             evaluate(args, task, variant, stages[(variant, 2)].checkpoint)
             cells.append(cell(args, task, variant))
+    if args.run_act:
+        stages[("act", 2)] = train_act(args)
+        for task in args.tasks:
+            evaluate(args, task, "act", stages[("act", 2)].checkpoint, lerobot=True)
+            cells.append(cell(args, task, "act"))
     markdown, rows = tables(args, stages, cells)
     write_text_atomic(args.work / "results.md", markdown)
     write_text_atomic(args.work / "results.csv", rows)

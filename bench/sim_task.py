@@ -39,7 +39,7 @@ class Args:
     seeds: int = 100  # scenes per row
     seconds: float = 40.0  # a run without a verdict by then failed (the evaluation protocol's trial limit)
     sweep_seeds: int = 30  # scenes the fixed closure is chosen on
-    closures: tuple[float, ...] = (260.0, 280.0, 300.0, 320.0, 340.0, 360.0)  # gripper units to sweep
+    closures: tuple[float, ...] = tuple(float(c) for c in range(280, 441, 20))  # gripper units to sweep
 
 
 @dataclass(frozen=True)
