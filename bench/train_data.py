@@ -2,6 +2,7 @@
 
     .venv/bin/python -m bench.train_data --dataset PATH              # the tiny preset (CPU)
     .venv/bin/python -m bench.train_data --dataset PATH --preset small --vae-path VAE_DIR
+    .venv/bin/python -m bench.train_data --dataset PATH --preset cpu --cache-dir DATA/../.vtam-cache  # its VAE
 
 Prints the cache build time and size (a fresh cache folder unless --cache-dir is given), the reuse time, then
 items/s through `build_dataloader` with the cache, and with `data.latent_cache = False` (lerobot decodes the
@@ -59,6 +60,12 @@ def main(args: Args) -> None:
     with tempfile.TemporaryDirectory(prefix="vtam-bench-train-data-") as tmp:
         cache_dir = args.cache_dir or Path(tmp)
         info = check_dataset(config, args.dataset)
+        if config.model.vae == "learned" and config.vae_path is None:
+            from train.autoencoder import train_autoencoder
+
+            report = train_autoencoder(config, info, cache_dir, log=print)  # found, or trained (timed apart)
+            print(report.summary())
+            config = dataclasses.replace(config, vae_path=report.folder)
         vae = load_vae(config)
         print(
             f"{args.dataset}: {info.total_frames} frames, {len(info.episode_bounds)} episodes; preset "
