@@ -219,6 +219,26 @@ def convert(args: Args) -> None:
 
 
 # ---- 3. train ------------------------------------------------------------------------------------------------
+def train_vae(args: Args) -> float | None:
+    """The learned VAE of presets that use one (cpu), trained once on the dataset's frames before stage I and
+    cached beside it (`vtam train-vae` finds it the next time); its wall time, None for other presets."""
+    from train.config import preset  # the bench's only use of the trainer's config
+
+    if preset(args.preset).model.vae != "learned":
+        return None
+    marker = args.work / "runs" / "bench-vae.json"
+    if marker.is_file():
+        return float(json.loads(marker.read_text())["wall_s"])
+    t0 = time.monotonic()
+    with tqdm(total=1, desc="train the learned VAE", unit="vae") as bar:
+        cmd = vtam("train-vae", "--preset", args.preset, "--dataset", str(dataset_path(args)))
+        run(cmd, args.work / "logs" / "train-vae.log")
+        bar.update(1)
+    wall = time.monotonic() - t0
+    write_json_atomic(marker, {"wall_s": wall})
+    return wall
+
+
 def stage_dir(args: Args, variant: Variant, stage: int) -> Path:
     owner = STAGE1_OF[variant] if stage == 1 else variant
     return args.work / "runs" / owner / f"stage{stage}"
@@ -512,6 +532,7 @@ def main(args: Args) -> int:
     print("the fragile chip's hidden ranges:", json.dumps(task_parameters()), flush=True)
     record_demos(args)
     convert(args)
+    vae_s = train_vae(args)
     stages: dict[tuple[str, int], StageRecord] = {}
     cells: list[Cell] = []
     for variant in args.variants:
@@ -530,6 +551,8 @@ def main(args: Args) -> int:
     markdown, rows = tables(args, stages, cells)
     write_text_atomic(args.work / "results.md", markdown)
     write_text_atomic(args.work / "results.csv", rows)
+    if vae_s is not None:
+        markdown += f"\nThe learned VAE (trained once, shared by every variant) took {vae_s / 60:.1f} min.\n"
     print("\n" + markdown, end="")
     print(f"written to {args.work / 'results.md'} and {args.work / 'results.csv'}")
     return 0
