@@ -315,6 +315,21 @@ def test_bad_policies_are_refused_with_what_to_do(
     assert "Error" in status.text  # the end of the child's stderr says what broke
 
 
+def test_a_policy_saved_by_lerobot_train_is_offered_and_served_by_serve_policy_lerobot(
+    session: RecordSession, evaluation: Evaluation
+) -> None:
+    saved = session.data.area("runs") / "act" / "checkpoints" / "000002" / "pretrained_model"
+    saved.mkdir(parents=True)
+    (saved / "config.json").write_text(json.dumps({"type": "act"}))
+    (saved / "model.safetensors").write_bytes(b"not safetensors")
+    assert evaluation.checkpoints() == ["act/000002"]
+    evaluation.load("a", checkpoint="act/000002")  # a real `vtam serve-policy --lerobot-policy` that refuses it
+    wait_for(lambda: evaluation.status().policy != "loading", 120)
+    status = evaluation.status()
+    assert status.policy == "failed" and "`vtam serve-policy` exited (code 2)" in status.text, status.text
+    assert "policy_preprocessor.json" in status.text  # the lerobot loader's own word on what is missing
+
+
 @pytest.mark.slow
 def test_a_policy_process_serves_a_tiny_checkpoint_and_ends_on_sigterm(
     tiny_checkpoints: tuple[Path, Path],

@@ -49,6 +49,7 @@ from web.paths import check_name, shown
 from web.record import NotAllowed, RecordSession, Review, Status
 from web.train import ACTIVE, TrainJobs
 
+LEROBOT_MODEL = "pretrained_model"  # what lerobot-train saves in each of its checkpoints/NNNNNN/
 EVAL_SET = "eval"  # DATA/recordings/eval: the trials, and results.md / results.csv
 # where the app's policy server runs: one argument of its command line, so one plain word
 DEVICE_RE = re.compile(r"cpu|cuda(:\d{1,2})?")
@@ -356,7 +357,8 @@ class Evaluation:
 
     # ---- checkpoints ------------------------------------------------------------------------------------------
     def checkpoints(self) -> list[str]:
-        """`RUN/step_NNNNNN` of every stage-II checkpoint of the runs that are not training, newest first."""
+        """`RUN/step_NNNNNN` of every stage-II checkpoint of the runs that are not training, and `RUN/NNNNNN`
+        of every checkpoint a `lerobot-train` run under DATA/runs saved (ACT, Diffusion, ...), newest first."""
         found = []
         for job in self.jobs.jobs():
             if job.status in ACTIVE:
@@ -364,6 +366,13 @@ class Evaluation:
             for c in self.jobs.checkpoints(job.name):
                 if self._stage(c.path) == 2 and (c.path / "model.safetensors").is_file():
                     found.append((c.saved_at, f"{job.name}/{c.name}"))
+        runs = self.session.data.area("runs")
+        for saved in runs.glob(f"*/{CHECKPOINTS}/[0-9]*/{LEROBOT_MODEL}"):
+            run = saved.parent.parent.parent
+            if run.is_symlink() or not (saved / "model.safetensors").is_file():
+                continue  # a run linked in from elsewhere is not read (web.paths)
+            with contextlib.suppress(OSError):
+                found.append((saved.stat().st_mtime, f"{run.name}/{saved.parent.name}"))
         return [name for _, name in sorted(found, reverse=True)]
 
     def _stage(self, folder: Path) -> int | None:
@@ -381,7 +390,8 @@ class Evaluation:
             cached = self._stages[folder] = (mtime, stage if isinstance(stage, int) else None)
         return cached[1]
 
-    def _resolve(self, name: str) -> Path:
+    def _resolve(self, name: str) -> tuple[Path, bool]:
+        """The checkpoint folder `name` names, and whether it is a policy saved by lerobot."""
         runs = self.session.data.area("runs")
         run, _, step = name.strip().partition("/")
         if not run or not step or "/" in step:
@@ -390,6 +400,9 @@ class Evaluation:
                 "(no stage-II checkpoint yet: train one in the Train tab)"
             )
         folder = self.session.data.resolve("runs", run) / CHECKPOINTS / check_name(step, what="checkpoint")
+        lerobot = folder / LEROBOT_MODEL
+        if (lerobot / "model.safetensors").is_file() and (lerobot / "config.json").is_file():
+            return self.session.data.inside(lerobot, what=f"lerobot policy {name.strip()!r}"), True
         if not (folder / "model.safetensors").is_file():
             raise PolicyError(
                 f"cannot load the policy: there is no checkpoint {shown(name)} in {runs} "
@@ -402,7 +415,7 @@ class Evaluation:
                 f"cannot load the policy: {name} is a stage-{stage or '?'} checkpoint; the rig needs a stage-II "
                 "policy (train stage 2 on it in the Train tab)"
             )
-        return folder
+        return folder, False
 
     # ---- the policy -------------------------------------------------------------------------------------------
     def load(
@@ -421,10 +434,10 @@ class Evaluation:
                     f"cannot load the policy: {url!r} is not a policy server address; give it as "
                     "ws://HOST:PORT (what `vtam serve-policy` prints)"
                 )
-            folder = None
+            folder, lerobot = None, False
             what = url
         else:
-            folder = self._resolve(checkpoint)
+            folder, lerobot = self._resolve(checkpoint)
             what = checkpoint.strip()
         with self._lock:
             if self._state == "loading":
@@ -435,19 +448,28 @@ class Evaluation:
             self._state, self._text = "loading", f"loading {what} ..."
         threading.Thread(
             target=self._load,
-            args=(generation, what, folder, url, token.strip() or os.environ.get(TOKEN_ENV) or None, device),
+            args=(generation, what, folder, lerobot, url, token.strip() or os.environ.get(TOKEN_ENV) or None),
+            kwargs={"device": device},
             name="policy-load",
             daemon=True,
         ).start()
 
     def _load(
-        self, generation: int, what: str, folder: Path | None, url: str, token: str | None, device: str
+        self,
+        generation: int,
+        what: str,
+        folder: Path | None,
+        lerobot: bool,
+        url: str,
+        token: str | None,
+        *,
+        device: str,
     ) -> None:
         process = None
         try:
             if folder is not None:
                 process = PolicyProcess(
-                    folder, device=device, timeout_s=self.load_timeout_s, command=self.server
+                    folder, device=device, timeout_s=self.load_timeout_s, command=self.server, lerobot=lerobot
                 )
                 with self._lock:
                     if generation != self._generation:
