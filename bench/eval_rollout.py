@@ -89,6 +89,7 @@ def report(mode: str, done: list[TrialResult]) -> None:
     stale = sum(r.stats.stale_chunks for r in done)
     ticks = sum(r.stats.ticks for r in done)
     held = sum(r.stats.held_ticks for r in done)
+    startup = sum(r.stats.startup_ticks for r in done)
     limited = sum(r.limited for r in done)
     ended = collections.Counter(r.episode.outcome.stop_reason for r in done)
     if set(ended) != {"completed"}:  # a policy that failed (a server's timeout) ends its trial early
@@ -102,13 +103,15 @@ def report(mode: str, done: list[TrialResult]) -> None:
         print(f"{mode:7s}: no chunk arrived in {len(done)} trials; {held} ticks held")
         return
     print(
-        f"{mode:7s}: chunk latency median {np.median(latency):.0f} ms (max {latency.max():.0f}), "
+        f"{mode:7s}: chunk latency median {np.median(latency):.0f} ms "
+        f"(p90 {np.percentile(latency, 90):.0f}, max {latency.max():.0f}), "
         f"policy compute median {np.median(compute):.0f} ms; held {held / max(1, ticks + held):.1%} of ticks"
     )
     p90_ms = np.percentile(intervals, 90) * 1e3
     print(
         f"{mode:7s}: {chunks} chunks ({blocked} blocking, {stale} stale), {ticks} actions sent, "
-        f"{held} ticks held, {limited}/{ticks} actions changed by the safety limits; "
+        f"{held} ticks held ({startup} before a trial's first chunk), "
+        f"{limited}/{ticks} actions changed by the safety limits; "
         f"control {1 / np.median(intervals):.1f} Hz (tick interval p90 {p90_ms:.1f} ms)"
     )
 

@@ -182,7 +182,8 @@ def test_a_policy_faster_than_half_its_chunk_streams_without_a_single_hold(laten
     assert middle and set(middle) == {max(SPEC.horizon - lead, latency)}
     stats = pilot.stats
     assert stats.blocked_chunks == 0 and stats.stale_chunks == 0
-    assert stats.held_ticks == latency and stats.held_share == pytest.approx(latency / 150)
+    assert stats.held_ticks == stats.startup_ticks == latency  # all before the first chunk
+    assert stats.held_share == pytest.approx(latency / 150)
     assert stats.latency_ticks == [latency] * stats.chunks
 
 
@@ -244,6 +245,7 @@ def test_the_held_share_counts_the_ticks_the_arm_held_for_want_of_a_chunk() -> N
     held = sum("hold" in c.meta for c in commands)
     stats = pilot.stats
     assert held > 8 and stats.held_ticks == held and stats.ticks == 120 - held
+    assert stats.startup_ticks == 8  # the first chunk's wait; the rest are the gaps between chunks
     assert stats.held_share == pytest.approx(held / 120)
     assert f"{stats.ticks} actions sent, {held} ticks held ({held / 120:.1%})" in stats.summary()
     # streaming still holds less than holding still during every inference would (8 of every 18 ticks)

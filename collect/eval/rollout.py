@@ -75,6 +75,7 @@ class PilotStats:
     policy_s: list[float] = field(default_factory=list)  # per chunk: what the policy itself reported
     ticks: int = 0  # control ticks that sent a chunk's action
     held_ticks: int = 0  # ticks the arm held its last target waiting for a chunk (paused ticks not counted)
+    startup_ticks: int = 0  # of those, the ticks before the trial's first chunk (no policy can act sooner)
     tick_interval_s: list[float] = field(default_factory=list)  # between consecutive control ticks
     blocked_chunks: int = 0  # chunks computed with the arm held still (the policy was slower than its chunk)
     stale_chunks: int = 0  # chunks that arrived with every action in the past (dropped)
@@ -98,6 +99,8 @@ class PilotStats:
     def summary(self) -> str:
         share = self.held_share
         held = f"{self.held_ticks} ticks held" + (f" ({share:.1%})" if share is not None else "")
+        if self.chunks and self.startup_ticks:
+            held += f", {self.startup_ticks} of them before the first chunk"
         if not self.chunks:
             return f"no chunk received; {self.ticks} actions sent, {held}"
         lat = np.asarray(self.latency_s) * 1e3
@@ -213,6 +216,7 @@ class Pilot:
             chunk, step = self._chunk, self._step
             if chunk is None or step >= len(chunk.action):
                 self.stats.held_ticks += 1
+                self.stats.startup_ticks += not self.stats.chunks
                 return self._holding(arm, gripper, now_ns, "waiting")  # until a chunk arrives
             self._step += 1
             self._moved += 1
