@@ -26,6 +26,7 @@ The task's parameters (the fragile chip's hidden ranges) and this run's configur
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
@@ -36,6 +37,7 @@ import subprocess
 import sys
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -144,17 +146,22 @@ def vtam(*args: str) -> list[str]:
     return [sys.executable, "-m", "vtam", *args]
 
 
-def run(cmd: list[str], log: Path) -> None:
-    """Run one of the project's commands, its output appended to `log`; a failure stops the bench, naming it."""
+def run(cmd: list[str], log: Path, *, poll: Callable[[], object] = lambda: None) -> None:
+    """Run one of the project's commands, its output appended to `log`, calling `poll` every 2 s while it runs
+    (a progress bar counts what it made so far); a failure stops the bench, naming it."""
     log.parent.mkdir(parents=True, exist_ok=True)
     with log.open("a") as out:
         out.write(f"$ {' '.join(cmd)}\n")
         out.flush()
-        done = subprocess.run(cmd, stdout=out, stderr=subprocess.STDOUT, check=False)
-    if done.returncode != 0:
+        child = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
+        while child.poll() is None:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                child.wait(timeout=2.0)
+            poll()
+    if child.returncode != 0:
         tail = log.read_text().splitlines()[-15:]
         raise SystemExit(
-            f"error: {' '.join(cmd[2:4])} failed ({done.returncode}); see {log}:\n" + "\n".join(tail)
+            f"error: {' '.join(cmd[2:4])} failed ({child.returncode}); see {log}:\n" + "\n".join(tail)
         )
 
 
@@ -168,6 +175,11 @@ def record_demos(args: Args) -> None:
         folder = args.work / "demos" / task
         have = len(complete_episodes(folder))
         bar = tqdm(total=args.demos, initial=min(have, args.demos), desc=f"demos {task}", unit="demo")
+
+        def count(folder: Path = folder, bar: tqdm = bar) -> None:
+            bar.n = min(len(complete_episodes(folder)), args.demos)
+            bar.refresh()
+
         while have < args.demos:
             # scene seeds are `seed * 100003 + index` with the index counted from 0 in each call, so a resumed
             # call gets a seed of its own (never near the evaluation seeds 1000000 + k)
@@ -189,10 +201,10 @@ def record_demos(args: Args) -> None:
                     str(seed),
                 ),
                 args.work / "logs" / f"record-{task}.log",
+                poll=count,
             )
-            now = len(complete_episodes(folder))
-            bar.update(now - have)
-            have = now
+            have = len(complete_episodes(folder))
+            count()
         bar.close()
 
 
@@ -439,8 +451,9 @@ def evaluate(args: Args, task: str, variant: str, checkpoint: str, *, lerobot: b
                 args.device,
             ),
             args.work / "logs" / f"eval-{task}-{variant}.log",
+            poll=lambda: bar.update(min(len(trial_sidecars(folder)), args.trials) - bar.n),
         )
-        bar.update(len(trial_sidecars(folder)) - have)
+        bar.update(min(len(trial_sidecars(folder)), args.trials) - bar.n)
 
 
 # ---- 5. the table --------------------------------------------------------------------------------------------

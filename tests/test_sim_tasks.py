@@ -9,14 +9,12 @@ from typing import Any
 import numpy as np
 import pytest
 
-from collect.config import ScriptedTeleopConfig, SimArmConfig, SimGripperConfig
-from collect.devices import ArmState, GripperState, Stamp
+from collect.config import ScriptedTeleopConfig
 from collect.geometry import rot_z
 from collect.session import SessionPlan, TaskEnd, record_episodes
-from collect.sim.devices import SimArm, SimGripper
 from collect.sim.state import GRIPPER_MM_PER_UNIT, WorldSnapshot
 from collect.sim.tasks import EASY, FRAGILE, SIM_TASKS, ChipPhysics, sim_task
-from collect.sim.teleop import GRASP_Z, TOOL_DOWN, ScriptedTeleop, simulate
+from collect.sim.teleop import GRASP_Z, TOOL_DOWN, ScriptedTeleop, drive, simulate
 from collect.sim.world import SimWorld
 
 THICK_SEED, THIN_SEED, CURLED_SEED = 17, 15, 1  # 42.0 mm, 30.0 mm, a rim curled up 8.4 mm (asserted below)
@@ -110,25 +108,12 @@ class _Blind:
 
 def _blind_run(seed: int, seconds: float = 30.0) -> tuple[WorldSnapshot, list[str]]:
     world = SimWorld(seed=seed)
-    arm = SimArm("arm", SimArmConfig(), world)
-    gripper = SimGripper("gripper", SimGripperConfig(), world)
     operator = ScriptedTeleop("teleop", ScriptedTeleopConfig(), _Blind(world))  # type: ignore[arg-type]
     operator.on_episode_start(0, seed, FRAGILE.name)
     phases: list[str] = []
-    for k in range(round(seconds * 30)):
-        snap = world.step_for_test(1 / 30)
+    for snap, command in drive(world, operator, seconds):
         if snap.outcome is not None:
             break
-        stamp = Stamp(snap.t_ns, snap.t_ns, k)
-        state = ArmState(
-            stamp, snap.joints, snap.joint_velocities, snap.tcp_pose[:3, 3], snap.tcp_pose[:3, :3]
-        )
-        command = operator.next_command(
-            state, GripperState(stamp, snap.gripper_position, snap.gripper_target), snap.t_ns
-        )
-        assert command is not None
-        arm.command_pose(command.tcp_position, command.tcp_rotation)
-        gripper.command(command.gripper)
         if not phases or phases[-1] != command.meta["phase"]:
             phases.append(command.meta["phase"])
     return world.snapshot(), phases

@@ -207,15 +207,25 @@ def simulate(
     Yields the world and the operator's command at each control tick; physics runs at its own 100 Hz inside.
     `config` changes the operator (say, a grasp squeeze that crushes or drops the chip, or a fixed closure).
     """
-    from collect.config import ScriptedTeleopConfig, SimArmConfig, SimGripperConfig
-    from collect.sim.devices import SimArm, SimGripper
+    from collect.config import ScriptedTeleopConfig
     from collect.sim.world import SimWorld
 
     world = SimWorld(seed=seed)
-    arm = SimArm("arm", SimArmConfig(), world)
-    gripper = SimGripper("gripper", SimGripperConfig(), world)
     operator = ScriptedTeleop("teleop", config or ScriptedTeleopConfig(), world)
     operator.on_episode_start(0, seed, task)
+    return drive(world, operator, seconds, rate_hz=rate_hz)
+
+
+def drive(
+    world: SimWorld, operator: ScriptedTeleop, seconds: float, *, rate_hz: float = 30.0
+) -> Iterator[tuple[WorldSnapshot, TeleopCommand]]:
+    """Step `world` synchronously with `operator` driving its arm and gripper through the sim devices' limits,
+    yielding the world and the command at each control tick (`simulate` with an operator of your own)."""
+    from collect.config import SimArmConfig, SimGripperConfig
+    from collect.sim.devices import SimArm, SimGripper
+
+    arm = SimArm("arm", SimArmConfig(), world)
+    gripper = SimGripper("gripper", SimGripperConfig(), world)
     for k in range(round(seconds * rate_hz)):
         snap = world.step_for_test(1.0 / rate_hz)
         stamp = Stamp(snap.t_ns, snap.t_ns, k)
