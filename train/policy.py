@@ -119,6 +119,10 @@ class LocalPolicy:
         if vae_path is not None:
             config = dataclasses.replace(config, vae_path=vae_path)
         self.config = config
+        if config.threads:
+            # as in training (the preset's `threads`): on a shared 2-core machine the cpu preset's chunk took
+            # 282 ms with one thread and 9.4 s with two, their spin-waits starved by the rig's own threads
+            torch.set_num_threads(config.threads)
         self.model = VTAM(config)
         self.model.load_state_dict(weights)
         self.model.eval().to(device)
