@@ -323,7 +323,9 @@ def test_a_policy_saved_by_lerobot_train_is_offered_and_served_by_serve_policy_l
     (saved / "config.json").write_text(json.dumps({"type": "act"}))
     (saved / "model.safetensors").write_bytes(b"not safetensors")
     assert evaluation.checkpoints() == ["act/000002"]
-    evaluation.load("a", checkpoint="act/000002")  # a real `vtam serve-policy --lerobot-policy` that refuses it
+    evaluation.load(
+        "a", checkpoint="act/000002"
+    )  # a real `vtam serve-policy --lerobot-policy` that refuses it
     wait_for(lambda: evaluation.status().policy != "loading", 120)
     status = evaluation.status()
     assert status.policy == "failed" and "`vtam serve-policy` exited (code 2)" in status.text, status.text
