@@ -138,7 +138,7 @@ class ScriptedTeleopConfig:
 
     type: ClassVar[str] = "scripted"
     speed_m_s: float = 0.12  # TCP cruise speed
-    grasp_squeeze: float = 40.0  # gripper units commanded past the chip's visible width (presses the gel ~1 mm)
+    grasp_squeeze: float = 40.0  # gripper units closed past the chip's visible width (presses the gel ~1 mm)
     # a fixed gripper target to close to on any chip, touch unused (the fragile variant's vision-only bound);
     # None: the task's own grasp (the squeeze above on the easy chip, by feel on the fragile one)
     closure: float | None = None

@@ -140,8 +140,8 @@ class TargetTeleop:
 
     # ---- episodes and ground truth (the sim only) -----------------------------------------------------------
     def on_episode_start(self, index: int, seed: int, task: str) -> None:
-        if self._scripted is not None:
-            self._scripted.on_episode_start(index, seed, task)  # the sim places a new scene, the arm goes home
+        if self._scripted is not None:  # the sim places a new scene of the task, the arm goes home
+            self._scripted.on_episode_start(index, seed, task)
         with self._lock:
             self._target_p = self._target_r = self._command_p = self._command_r = None
             self._gripper = GRIPPER_RANGE[1]
