@@ -40,7 +40,7 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import tyro
 from tqdm import tqdm
@@ -410,7 +410,7 @@ def eval_dir(args: Args, task: str, variant: str) -> Path:
     return args.work / "eval" / task / variant
 
 
-def trial_sidecars(folder: Path) -> list[dict[str, object]]:
+def trial_sidecars(folder: Path) -> list[dict[str, Any]]:
     out = []
     for mcap in sorted(folder.glob("*.mcap")) if folder.is_dir() else []:
         sidecar = read_sidecar(mcap)
