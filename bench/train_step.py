@@ -39,6 +39,7 @@ class Args:
     batch: int | None = None  # default: the preset's batch size
     steps: int = 6  # timed steps per stage (after 2 warm-up steps)
     denoise_steps: int = 10
+    threads: int | None = None  # torch CPU threads (default: the preset's `threads`, else torch's own)
     peak_flops: float = H100_BF16_PEAK  # for MFU on a GPU
 
 
@@ -98,8 +99,9 @@ def main(args: Args) -> None:
     device = torch.device("cuda" if cuda else "cpu")
     batch = args.batch or config.optim.batch_size
     dtype = torch.bfloat16 if cuda else torch.float32
-    if config.threads and not cuda:
-        torch.set_num_threads(config.threads)  # as `vtam train` runs the preset
+    threads = args.threads if args.threads is not None else config.threads
+    if threads and not cuda:
+        torch.set_num_threads(threads)  # as `vtam train` runs the preset
     print(
         f"preset {args.preset}, batch {batch}, {device}, {dtype}, {torch.get_num_threads()} threads, "
         f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"

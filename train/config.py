@@ -306,7 +306,7 @@ def _cpu() -> TrainConfig:
       cost is dominated by the token count (3 views x 4 latent frames x 16 = 192 tokens a sample; at 8x the same
       model measured ~4x slower a step);
     * 4 blocks of 4 x 32 = 128 hidden (paper 28 of 2048), expert 128 wide (paper 512): 1.9 M (stage I) and 1.6 M
-      (stage II) trained parameters, 1800 steps each (paper 50k / 20k);
+      (stage II) trained parameters, 1500 steps each (paper 50k / 20k);
     * 2 memory frames 15 apart (paper 4, 8 apart): the same ~1 s of history for half the memory tokens;
     * the 5-frame video chunk is strided 13 frames, so it covers 52 of the 54 actions' 1.8 s, as GE-Act pairs
       its video chunk with the action chunk; the action chunk keeps the paper's 54 steps (1.8 s at 30 Hz), long
@@ -315,12 +315,15 @@ def _cpu() -> TrainConfig:
     * lr 5e-4 with 200 warm-up steps in both stages (paper 3e-4 / 5e-5 over 1000): a few thousand steps, not 50k;
     * one torch thread (`threads`), since the 2 cores are shared with the simulator, the app or another run;
     * EMA 0.995 of the weights (the paper names none): it smooths the last few hundred of a short run's steps;
+    * its VAE trains 2000 steps first (`autoencoder`; 0.25 / 0.6 s a step on 1- / 5-frame clips), once per dataset;
     * colour jitter stays off (the sim's lighting and colours never change, and each jittered copy would
       add a full encode of the camera views to the cache build); no random shift (a cell is 16 px at 64x64).
     """
     return TrainConfig(
         preset="cpu",
-        steps=1800,  # ~0.55-0.7 s a step (stage I / II) measured on the shared 2-core machine: ~20 min each
+        # median of 3 bench runs on the shared 2-core machine: 0.55 s (stage I) / 0.67 s (stage II) a step, so
+        # ~14-17 min each, leaving room for the latent cache and for heavier load (0.9 s a step at worst seen)
+        steps=1500,
         mixed_precision="no",
         threads=1,  # see `threads`: a shared 2-core machine is this preset's home
         checkpoint_every=500,
