@@ -220,13 +220,16 @@ def convert(args: Args) -> None:
     demos = {p.name for task in args.tasks for p in complete_episodes(args.work / "demos" / task)}
     root = dataset_path(args)
     converted = {Path(str(r["source"])).name for r in read_index(root)} if root.is_dir() else set()
-    if demos <= converted:
-        return
+    marker = args.work / "datasets" / "bench-convert.json"  # the demos a finished conversion was given
+    tried = set(json.loads(marker.read_text())["demos"]) if marker.is_file() else set()
+    if demos <= converted | tried:
+        return  # each demo is in the dataset, or the converter refused it already (its log says why)
     with tqdm(total=1, desc="convert", unit="dataset") as bar:
         run(
             vtam("convert", *sources, "--dataset", str(root), *args.convert_args),
             args.work / "logs" / "convert.log",
         )
+        write_json_atomic(marker, {"demos": sorted(demos)})
         bar.update(1)
 
 
@@ -247,6 +250,7 @@ def train_vae(args: Args) -> float | None:
         run(cmd, args.work / "logs" / "train-vae.log")
         bar.update(1)
     wall = time.monotonic() - t0
+    marker.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(marker, {"wall_s": wall})
     return wall
 
@@ -325,6 +329,7 @@ def train_stage(args: Args, variant: Variant, stage: int) -> StageRecord:
                 os.killpg(child.pid, signal.SIGINT)  # Ctrl-C: the trainer finishes the step and saves
                 interrupted, stopped_by = True, "time"
         wall = spent + time.monotonic() - t0
+    run_dir.mkdir(parents=True, exist_ok=True)
     write_json_atomic(spent_path, {"wall_s": wall})
     checkpoint = latest_checkpoint(run_dir)
     if checkpoint is None or (child.returncode != 0 and not interrupted):
@@ -393,6 +398,7 @@ def train_act(args: Args) -> StageRecord:
                 os.killpg(child.pid, signal.SIGTERM)
                 stopping, stopped_by = True, "time"
     wall = spent + time.monotonic() - t0
+    out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(spent_path, {"wall_s": wall})
     saved = sorted(p for p in (out / "checkpoints").glob("[0-9]*") if (p / "pretrained_model").is_dir())
     if not saved or (child.returncode != 0 and not stopping):
