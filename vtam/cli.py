@@ -34,8 +34,8 @@ class Record:
     """Length of each episode in seconds (the scripted sim operator needs about 10 s per pick and place)."""
     task: str = "pick_place_chip"
     """Task name, recorded in every episode and used in the file names."""
-    instruction: str = "pick up the chip and place it on the plate"
-    """The language instruction for the task."""
+    instruction: str | None = None
+    """The language instruction for the task (default: the sim task's own, e.g. the fragile chip's)."""
     operator: str | None = None
     """Who is recording (defaults to the login name)."""
     rig: Path | None = None
@@ -62,6 +62,7 @@ class Record:
         from collect.recorder.recorder import RecorderError, RecorderSettings
         from collect.recorder.recover import RecoveryError
         from collect.session import SessionPlan, record_episodes, recover_episode
+        from collect.sim.tasks import sim_task
 
         if self.recover is not None:
             try:
@@ -87,7 +88,7 @@ class Record:
                 episodes=self.episodes,
                 seconds=self.seconds,
                 task=self.task,
-                instruction=self.instruction,
+                instruction=self.instruction or sim_task(self.task).instruction,
                 seed=seed,
                 reset_seconds=self.reset_seconds,
                 calibrate_tactile=self.calibrate_tactile,

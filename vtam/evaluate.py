@@ -47,8 +47,9 @@ class Eval:
     """Time limit of one trial."""
     task: str = "pick_place_chip"
     """Task name, recorded in every trial."""
-    instruction: str = "pick up the chip and place it on the plate"
-    """The language instruction the policy is conditioned on."""
+    instruction: str | None = None
+    """The language instruction the policy is conditioned on (default: the sim task's own, as `vtam record`
+    writes it)."""
     label: str = ""
     """An ablation's name, shown beside the checkpoint in the tables."""
     rig: Path | None = None
@@ -71,6 +72,7 @@ class Eval:
         from collect.eval.results import results, to_markdown, trials_from_folders
         from collect.files import FolderLockedError
         from collect.recorder.recorder import RecorderError
+        from collect.sim.tasks import sim_task
 
         if self.results:
             missing = [str(p) for p in self.results if not p.is_dir()]
@@ -101,7 +103,7 @@ class Eval:
         real = self.rig is not None
         plan = EvalPlan(
             out=self.out,
-            tasks=(EvalTask(self.task, self.instruction),),
+            tasks=(EvalTask(self.task, self.instruction or sim_task(self.task).instruction),),
             trials=self.trials,
             seconds=self.seconds,
             seed=self.seed,
