@@ -243,13 +243,16 @@ def train_vae(args: Args) -> float | None:
         return None
     marker = args.work / "runs" / "bench-vae.json"
     if marker.is_file():
-        return float(json.loads(marker.read_text())["wall_s"])
-    t0 = time.monotonic()
+        recorded = json.loads(marker.read_text())["wall_s"]
+        return None if recorded is None else float(recorded)
+    log = args.work / "logs" / "train-vae.log"
     with tqdm(total=1, desc="train the learned VAE", unit="vae") as bar:
         cmd = vtam("train-vae", "--preset", args.preset, "--dataset", str(dataset_path(args)))
-        run(cmd, args.work / "logs" / "train-vae.log")
+        run(cmd, log)
         bar.update(1)
-    wall = time.monotonic() - t0
+    # the trainer's own figure ("learned VAE trained in N s"), from this run or one an interrupted bench started
+    trained = re.findall(r"learned VAE trained in (\d+) s", log.read_text())
+    wall = float(trained[-1]) if trained else None
     marker.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(marker, {"wall_s": wall})
     return wall

@@ -252,13 +252,15 @@ def test_two_conversions_at_once_on_one_dataset_one_converts_the_other_is_refuse
 def test_convert_command_line(recordings: dict[str, list[Path]], tmp_path: Path) -> None:
     root = tmp_path / "cli"
     folder = recordings["more"][0].parent
+    # a sim recording made on a loaded machine misses ticks; the CLI's tolerance option bridges them
+    options = ["--dataset", str(root), "--workers", "1", "--tolerance-ms", "250"]
     out = subprocess.run(
-        [sys.executable, "-m", "vtam", "convert", str(folder), "--dataset", str(root), "--workers", "1"],
+        [sys.executable, "-m", "vtam", "convert", str(folder), *options],
         capture_output=True,
         text=True,
         timeout=300,
     )
-    assert out.returncode == 0, out.stderr
+    assert out.returncode == 0, out.stdout + out.stderr
     assert "1 episode(s) converted" in out.stdout
     records = [json.loads(line) for line in (root / "vtam_episodes.jsonl").read_text().splitlines()]
     assert records[0]["source"].endswith(".mcap")

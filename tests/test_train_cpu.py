@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -142,6 +143,10 @@ def test_the_learned_vae_trains_on_the_dataset_caches_and_reports(tiny_dataset: 
     clips = (frames["front"][0][:64].float() / 127.5 - 1).unsqueeze(2)
     z = vae.encode(clips)  # normalised by the statistics of the training frames: about unit scale
     assert z.shape == (64, 8, 1, 4, 4) and 0.3 < float(z.std()) < 3.0
+
+    # the same VAE read from elsewhere (the copy a checkpoint carries, for stage II) keys the same latent cache
+    copy = shutil.copytree(folder, tmp_path / "checkpoint-vae")
+    assert load_vae(dataclasses.replace(config, vae_path=copy)).fingerprint() == vae.fingerprint()
 
 
 def test_a_cpu_run_carries_its_vae_and_its_ema_to_the_policy(tiny_dataset: Path, tmp_path: Path) -> None:

@@ -134,7 +134,7 @@ def fake_root(data: DataRoot, monkeypatch: pytest.MonkeyPatch) -> DataRoot:
 @pytest.mark.parametrize(
     ("arguments", "needle"),
     [
-        ({"preset": "huge"}, "unknown preset 'huge'; choose one of tiny, small, paper"),
+        ({"preset": "huge"}, "unknown preset 'huge'; choose one of tiny, cpu, small, paper"),
         ({"dataset": "nothing"}, "no dataset named 'nothing'"),
         ({"dataset": "../sim"}, "not allowed"),
         ({"name": "../x"}, "not allowed"),

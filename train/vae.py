@@ -115,13 +115,14 @@ class VideoVAE:
         return z.reshape(b, n, *z.shape[1:]).squeeze(3).permute(0, 2, 1, 3, 4)
 
     def fingerprint(self) -> str:
-        """sha256 of the VAE's config, what it was loaded from and every weight: a latent cache key."""
+        """sha256 of the VAE's kind, config and every weight: a latent cache key. Where it was loaded from is
+        left out, so the same VAE read from a checkpoint (stage II, a resume) finds the latents stage I cached
+        with the copy beside the dataset, instead of encoding the whole dataset again."""
         if self._fingerprint is None:
             digest = hashlib.sha256()
             config = {k: v for k, v in dict(self.model.config).items() if not k.startswith("_")}
-            digest.update(
-                json.dumps({"config": config, **self.description}, sort_keys=True, default=str).encode()
-            )
+            what = {k: v for k, v in self.description.items() if k != "path"}
+            digest.update(json.dumps({"config": config, **what}, sort_keys=True, default=str).encode())
             for name, tensor in sorted(self.model.state_dict().items()):
                 digest.update(name.encode())
                 digest.update(tensor.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes())
