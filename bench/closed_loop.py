@@ -88,6 +88,10 @@ class Args:
     minutes_per_stage: float = 17.0  # wall time of each training stage
     steps: int = 1_000_000  # a stage also ends after this many steps
     replan_s: float = 1.0  # the paper's 1 Hz inference
+    # the sim cameras' size for demos and trials (work/rig.toml): the cpu preset sees 64x64 and ACT the dataset's
+    # own size, so 160x120 keeps what they see while rendering, conversion and ACT cost a sixteenth of 640x480
+    camera_width: int = 160
+    camera_height: int = 120
     seed: int = 7  # demo scene seeds (never the evaluation seeds)
     device: str = "cpu"  # where the policies run during evaluation
     quick: bool = False  # a configuration that runs in under 30 minutes: few demos, trials and minutes
@@ -166,6 +170,22 @@ def run(cmd: list[str], log: Path, *, poll: Callable[[], object] = lambda: None)
 
 
 # ---- 1. demos ------------------------------------------------------------------------------------------------
+def rig_file(args: Args) -> Path:
+    """The sim rig of the demos and the trials, as a rig TOML (`vtam record --rig`, `vtam eval --rig`)."""
+    camera = f'type = "sim-camera"\nwidth = {args.camera_width}\nheight = {args.camera_height}\n'
+    devices = {"front": camera, "wrist": camera, "tactile": 'type = "sim-gelsight"\n'}
+    devices |= {
+        "arm": 'type = "sim-xarm6"\n',
+        "gripper": 'type = "sim-gripper"\n',
+        "teleop": 'type = "scripted"\n',
+    }
+    text = 'name = "bench-sim"\n' + "".join(f"[devices.{role}]\n{body}" for role, body in devices.items())
+    path = args.work / "rig.toml"
+    if not path.is_file() or path.read_text() != text:
+        write_text_atomic(path, text)
+    return path
+
+
 def complete_episodes(folder: Path) -> list[Path]:
     return [p for p in sorted(folder.glob("*.mcap")) if is_complete(p)] if folder.is_dir() else []
 
@@ -199,6 +219,8 @@ def record_demos(args: Args) -> None:
                     SIM_TASKS[task].instruction,
                     "--seed",
                     str(seed),
+                    "--rig",
+                    str(rig_file(args)),
                 ),
                 args.work / "logs" / f"record-{task}.log",
                 poll=count,
@@ -458,6 +480,8 @@ def evaluate(args: Args, task: str, variant: str, checkpoint: str, *, lerobot: b
                 str(args.replan_s),
                 "--device",
                 args.device,
+                "--rig",
+                str(rig_file(args)),
             ),
             args.work / "logs" / f"eval-{task}-{variant}.log",
             poll=lambda: bar.update(min(len(trial_sidecars(folder)), args.trials) - bar.n),
@@ -554,7 +578,7 @@ def main(args: Args) -> int:
     print("the fragile chip's hidden ranges:", json.dumps(task_parameters()), flush=True)
     record_demos(args)
     convert(args)
-    vae_s = train_vae(args)
+    vae_s = train_vae(args) if args.variants else None  # ACT alone (--only act) needs no VAE
     stages: dict[tuple[str, int], StageRecord] = {}
     cells: list[Cell] = []
     for variant in args.variants:

@@ -241,6 +241,16 @@ class RigConfig:
                     f"devices.{role}: missing; a rig needs front, wrist, tactile and arm devices"
                 )
 
+    @property
+    def simulated(self) -> bool:
+        """The simulated rig with its scripted operator: the sim lays each episode's scene from its seed and
+        judges it (a TOML of sim devices without the autopilot stands in for a real rig, judged by a person)."""
+        teleop = self.devices.get("teleop")
+        scripted = isinstance(teleop, ScriptedTeleopConfig) or (
+            isinstance(teleop, TargetTeleopConfig) and teleop.autopilot
+        )
+        return isinstance(self.devices["arm"], SimArmConfig) and scripted
+
     def build(self) -> dict[Role, Device]:
         """Instantiate every device (unopened)."""
         ctx = BuildContext(seed=self.seed)
@@ -329,8 +339,9 @@ def _device_from_table(table: dict[str, Any], *, key: str, source: str) -> Devic
         raise ConfigError(f"{source}: {key}: {e}") from e
 
 
-def interactive_sim_rig(seed: int = 0) -> RigConfig:
-    """The simulated rig driven by the target input (the app's gizmo and keys), which holds the arm until told
-    otherwise; its scripted operator is the autopilot, and the judge of every episode."""
-    rig = RigConfig(seed=seed)
+def interactive_sim_rig(seed: int = 0, base: RigConfig | None = None) -> RigConfig:
+    """The simulated rig (`base`'s devices, e.g. cameras at another size, else the default ones) driven by the
+    target input (the app's gizmo and keys), which holds the arm until told otherwise; its scripted operator is
+    the autopilot, and the judge of every episode."""
+    rig = RigConfig(seed=seed) if base is None else dataclasses.replace(base, seed=seed)
     return dataclasses.replace(rig, devices={**rig.devices, "teleop": TargetTeleopConfig()})

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import subprocess
@@ -157,3 +158,33 @@ def test_with_a_rig_the_operator_resets_and_labels_each_trial_at_the_console(tmp
     assert run.stdout.count("reset the scene") == 3 and run.stdout.count("did it succeed?") == 3
     assert [t.success for t in trials_from_folders([out])] == [True, False, None]
     assert "| pick_place_chip | 1/2 (50%, 95% CI 9-91%), 1 pending |" in run.stdout
+
+
+SMALL_SIM_RIG = RIG_WITHOUT_JUDGE.replace(
+    'type = "sim-camera"', 'type = "sim-camera"\nwidth = 160\nheight = 120'
+)
+SMALL_SIM_RIG = SMALL_SIM_RIG.replace("autopilot = false", "autopilot = true")
+
+
+def test_a_sim_rig_toml_with_the_autopilot_is_judged_by_the_sim_at_its_own_camera_size(
+    tmp_path: Path,
+) -> None:
+    rig = tmp_path / "rig.toml"
+    rig.write_text(SMALL_SIM_RIG)  # what bench.closed_loop writes: sim devices, smaller cameras
+    server = PolicyServer(Still(checkpoint="still/step_000003"), port=0).start()
+    try:
+        out = tmp_path / "eval"
+        url = f"ws://127.0.0.1:{server.port}"
+        args = ("--rig", str(rig), "--policy-url", url, "--trials", "1", "--seconds", "1.0", "--seed", "42")
+        run = vtam("eval", *args, "--out", str(out))  # no stdin: a console prompt would fail the run
+    finally:
+        server.stop()
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert "reset the scene" not in run.stdout and ": failure;" in run.stdout  # the sim judged the trial
+    (trial,) = trials_from_folders([out])
+    assert trial.success is False
+    (sidecar,) = out.glob("*.json")
+    episode = json.loads(sidecar.read_text())["episode"]
+    sizes = {s["name"]: (s.get("width"), s.get("height")) for s in episode["streams"]}
+    assert sizes["front"] == sizes["wrist"] == (160, 120)
+    assert episode["extra"]["seed"] == "42" and episode["rig"]["devices"]["front"]["width"] == 160

@@ -10,6 +10,7 @@ vtam serve-policy --checkpoint RUN --port P                 serve a policy to `v
 
 from __future__ import annotations
 
+import dataclasses
 import secrets
 import sys
 from dataclasses import dataclass
@@ -83,6 +84,8 @@ class Record:
         seed = self.seed if self.seed is not None else secrets.randbelow(2**31)
         try:
             rig = RigConfig.from_toml(self.rig) if self.rig is not None else RigConfig(seed=seed)
+            if rig.simulated:  # a sim rig's TOML (other camera sizes) takes --seed as the default rig does
+                rig = dataclasses.replace(rig, seed=seed)
             plan = SessionPlan(
                 out=self.out,
                 episodes=self.episodes,

@@ -53,7 +53,8 @@ class Eval:
     label: str = ""
     """An ablation's name, shown beside the checkpoint in the tables."""
     rig: Path | None = None
-    """A rig TOML file naming the devices (default: the built-in simulated rig)."""
+    """A rig TOML file naming the devices (default: the built-in simulated rig); a TOML of sim devices with the
+    autopilot (e.g. smaller cameras) is still judged by the sim, one without it by the operator."""
     seed: int = EVAL_SEED
     """Trial k uses scene seed seed + k (the sim places the chip and plate from it)."""
     replan_s: float = 1.0
@@ -95,12 +96,14 @@ class Eval:
             print("error: --trials must be >= 1, --seconds and --replan-s > 0", file=sys.stderr)
             return 2
         try:
-            rig = RigConfig.from_toml(self.rig) if self.rig is not None else interactive_sim_rig(self.seed)
+            rig = RigConfig.from_toml(self.rig) if self.rig is not None else None
+            if rig is None or rig.simulated:  # a sim rig's TOML (other camera sizes) is judged by the sim too
+                rig = interactive_sim_rig(self.seed, rig)
             policy, release = self._policy()
         except (ConfigError, FileNotFoundError, ValueError, ConnectionError, RuntimeError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
-        real = self.rig is not None
+        real = not rig.simulated
         plan = EvalPlan(
             out=self.out,
             tasks=(EvalTask(self.task, self.instruction or sim_task(self.task).instruction),),
