@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +22,7 @@ from collect.recorder.recorder import RecorderSettings
 from collect.session import SessionPlan, record_episodes
 from dataset.convert import ConvertOptions, convert, read_index
 from dataset.episode import EpisodeError
+from tests.waiting import wait_for
 
 SETTINGS = RecorderSettings(min_free_bytes=1 << 26)
 FAST = ConvertOptions(workers=1, on_gap="drop-span", min_span_s=0.5)
@@ -184,6 +185,16 @@ def test_a_truncated_episode_is_recovered_and_converted(
     assert (tmp_path / f"{source.name}.truncated").exists()
 
 
+def files_under(folder: Path) -> set[Path]:
+    """The files below `folder`, relative to it (a file a writer removes meanwhile is left out)."""
+    found = set()
+    with contextlib.suppress(OSError):
+        for path in folder.rglob("*"):
+            if path.is_file():
+                found.add(path.relative_to(folder))
+    return found
+
+
 def test_killing_a_conversion_leaves_the_previous_dataset_unchanged(
     recordings: dict[str, list[Path]], tmp_path: Path
 ) -> None:
@@ -197,11 +208,16 @@ def test_killing_a_conversion_leaves_the_previous_dataset_unchanged(
         start_new_session=True,  # so that its worker processes die with it
     )
     try:
-        deadline = time.monotonic() + 60
+        # killed once the new episodes' writing has begun: a file the published dataset does not have appears in
+        # the staging copy (whatever this machine's speed, the kill lands mid-conversion, before the publish)
+        published = files_under(root)
         staging = f".{root.name}.staging-"
-        while time.monotonic() < deadline and not any(p.name.startswith(staging) for p in tmp_path.iterdir()):
-            time.sleep(0.05)
-        time.sleep(1.5)  # well into writing the first episode
+
+        def writing() -> bool:
+            stagings = [p for p in tmp_path.iterdir() if p.name.startswith(staging)]
+            return any(files_under(s) - published for s in stagings)
+
+        wait_for(writing, 120, what="the conversion writing into its staging copy")
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(timeout=10)
     finally:

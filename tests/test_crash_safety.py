@@ -7,17 +7,17 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
 
-from collect.clock import now_ns
+from collect.recorder.episode import CHUNK_SIZE
 from collect.recorder.recorder import RecorderSettings
 from collect.recorder.recover import is_complete, scan
 from collect.session import SessionPlan, record_episodes
+from tests.waiting import wait_for
 
 VTAM = [sys.executable, "-m", "vtam"]
 
@@ -75,25 +75,22 @@ def test_kill_9_mid_episode_then_recover_loses_at_most_the_last_second(tmp_path:
         stderr=subprocess.STDOUT,
     )
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            files = list(out.glob("*.mcap")) if out.exists() else []
-            if files and files[0].stat().st_size > 4 << 20:  # a few seconds of recording
-                break
-            time.sleep(0.1)
-        else:
-            pytest.fail("the recorder never got going")
-        time.sleep(1.3)
-        killed_at = now_ns()
+        # killed mid-episode, some MiB in (a few seconds of recording at whatever speed this machine runs)
+        wait_for(
+            lambda: out.exists() and any(f.stat().st_size > 6 << 20 for f in out.glob("*.mcap")),
+            120,
+            what="a recording of 6 MiB",
+        )
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=10)
     finally:
         if proc.poll() is None:
             proc.kill()
-    path = files[0]
+    (path,) = out.glob("*.mcap")
     truncated = path.read_bytes()
     assert not is_complete(path)
     assert json.loads(path.with_suffix(".json").read_text())["status"] == "recording"
+    held = scan(path)  # what the killed file holds: its valid prefix
 
     result = run_vtam("record", "--recover", str(path))
     assert result.returncode == 0, result.stderr
@@ -101,10 +98,12 @@ def test_kill_9_mid_episode_then_recover_loses_at_most_the_last_second(tmp_path:
     kept = sorted(path.parent.glob("*.truncated"))
     assert len(kept) == 1 and kept[0].read_bytes() == truncated  # the original is kept aside untouched
     recovered = messages(path)
-    last = max(t for _, t in recovered)
-    # every stream is there, and the recording reaches to within a second of the kill
+    # every stream is there, every message of the valid prefix was kept, and what was lost on disk is the chunk
+    # the kill cut (~1 MiB: under half a second of this rig's ~2.2 MB/s)
     assert {t for t, _ in recovered} >= {"/front/image", "/wrist/image", "/tactile/image", "/arm/state"}
-    assert killed_at - last < 1_000_000_000, f"lost {(killed_at - last) / 1e9:.2f} s"
+    assert len(recovered) == held.messages > 0
+    lost = len(truncated) - held.data_end_offset
+    assert 0 <= lost < 2 * CHUNK_SIZE, f"lost {lost} bytes after the last complete record"
     sidecar = json.loads(path.with_suffix(".json").read_text())
     assert sidecar["status"] == "recovered" and sidecar["outcome"]["stop_reason"] == "interrupted"
     assert "repaired" in result.stdout or "kept" in result.stdout

@@ -11,9 +11,16 @@ class Ticks(Protocol):
     def tick(self) -> None: ...
 
 
-def wait_for(predicate: Callable[[], object], timeout_s: float = 10.0, *, tick: Ticks | None = None) -> None:
+def wait_for(
+    predicate: Callable[[], object],
+    timeout_s: float = 10.0,
+    *,
+    tick: Ticks | None = None,
+    what: str = "the condition",
+) -> None:
     """Poll `predicate` until it is true (ticking `tick`, a RecordSession, between polls, as the app's loop
-    does); fail the test after `timeout_s`."""
+    does); fail the test after `timeout_s`, naming `what` it waited for (a timeout is a failure message, not a
+    pacing device: make it generous)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if tick is not None:
@@ -21,4 +28,4 @@ def wait_for(predicate: Callable[[], object], timeout_s: float = 10.0, *, tick: 
         if predicate():
             return
         time.sleep(0.02)
-    raise AssertionError("condition not reached in time")
+    raise AssertionError(f"{what}: not reached in {timeout_s:g} s")
