@@ -1,8 +1,9 @@
-"""Frame time of the simulated cameras' renderer: `.venv/bin/python -m bench.sim_render`.
+"""Frame time of the simulated sensors' renderers: `.venv/bin/python -m bench.sim_render`.
 
 Renders a few hundred frames of the arm sweeping over the table (gripper opening and closing) for the front and
-the wrist camera, pinned to one CPU core with cv2 single-threaded, and prints median / p95 milliseconds per
-frame. The rig's budget is 3 ms per 640x480 frame on one core.
+the wrist camera, and as many GelSight frames of a contact moving and pressing harder, pinned to one CPU core
+with cv2 single-threaded, and prints median / p95 milliseconds per frame. The rig's budgets on one core: 3 ms
+per 640x480 camera frame, 2 ms per 320x240 GelSight frame.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 
 from collect.sim.render import CameraModel, SceneRenderer, front_camera_pose, wrist_camera_pose
 from collect.sim.state import WorldSnapshot
+from collect.sim.tactile import GelSightRenderer, TactileContact
 
 # a pose with the gripper 25 cm above the table, pointing down, and how far each joint swings about it
 _READY = np.array([0.0, -0.45, -0.82, 0.0, 1.27, 0.0])
@@ -49,6 +51,19 @@ def time_camera(renderer: SceneRenderer, snapshots: list[WorldSnapshot], wrist: 
     return np.array(times)
 
 
+def time_tactile(frames: int) -> np.ndarray:
+    """Milliseconds per GelSight frame while a contact slides and presses harder (every frame a new one)."""
+    renderer, rng = GelSightRenderer(seed=3), np.random.default_rng(0)
+    ms = []
+    for step in range(frames):
+        k = step % 50
+        contact = TactileContact(0.5 + 0.01 * k, (0.002 * k, 0.0), (0.5, 0.5), 0.15)
+        start = time.perf_counter()
+        renderer.render(contact, rng)
+        ms.append((time.perf_counter() - start) * 1e3)
+    return np.array(ms)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=400)
@@ -66,6 +81,10 @@ def main() -> None:
         print(
             f"{name:>6}: median {np.median(ms):.2f} ms  p95 {np.percentile(ms, 95):.2f} ms  max {ms.max():.2f} ms"
         )
+    ms = time_tactile(args.frames)
+    print(
+        f"tactile: median {np.median(ms):.2f} ms  p95 {np.percentile(ms, 95):.2f} ms  max {ms.max():.2f} ms (320x240)"
+    )
 
 
 if __name__ == "__main__":

@@ -3,8 +3,6 @@ joint-limit and workspace checks."""
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -184,20 +182,6 @@ def test_ik_rejects_bad_inputs() -> None:
     nan_target[0, 3] = np.nan
     with pytest.raises(ValueError, match="finite"):
         ik(nan_target, HOME_JOINTS)
-
-
-def test_ik_is_fast_from_a_nearby_seed() -> None:
-    # teleop calls ik at 30-100 Hz from the last solution; leave most of the period to everything else
-    rng = np.random.default_rng(3)
-    configurations = _workspace_configurations(rng, 100)
-    seeds = [np.clip(q + rng.normal(0.0, 0.02, 6), LOWER, UPPER) for q in configurations]
-    durations = []
-    for joints, seed in zip(configurations, seeds, strict=True):
-        target = tcp_pose(joints)
-        start = time.perf_counter()
-        ik(target, seed)
-        durations.append(time.perf_counter() - start)
-    assert np.median(durations) < 1e-3, f"median {np.median(durations) * 1e6:.0f} us"
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import cv2
 import numpy as np
 import pytest
@@ -184,15 +182,3 @@ def test_fixed_seed_and_rng_reproduce_the_sequence() -> None:
         np.testing.assert_array_equal(a, b)
     assert not np.array_equal(first[0], sequence(5, 10)[0])  # another rng: other noise
     assert not np.array_equal(first[0], sequence(6, 9)[0])  # another gel
-
-
-def test_a_moving_contact_renders_fast(renderer: GelSightRenderer) -> None:
-    rng = np.random.default_rng(0)
-    durations = []
-    for step in range(50):
-        contact = TactileContact(0.5 + 0.01 * step, (0.002 * step, 0.0), (0.5, 0.5), 0.15)
-        start = time.perf_counter()
-        renderer.render(contact, rng)
-        durations.append(time.perf_counter() - start)
-    # The budget is 2 ms on an idle core; the bound leaves room for a loaded test machine.
-    assert np.median(durations) < 0.01

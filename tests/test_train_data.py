@@ -6,7 +6,6 @@ import dataclasses
 import json
 import os
 import shutil
-import time
 from pathlib import Path
 
 import numpy as np
@@ -231,12 +230,10 @@ def test_normalisation_round_trips_and_its_stats_survive_json(dataset: TrainingD
 def test_latent_cache_is_reused_and_rebuilt_when_the_dataset_changes(
     cache: LatentCache, info: DatasetInfo, cache_dir: Path, vae: VideoVAE, tmp_path: Path
 ) -> None:
-    t0 = time.perf_counter()
     again = LatentCache(TINY, info, cache_dir, vae).build()
-    reuse = time.perf_counter() - t0
-    print(f"latent cache: built in {cache.build_seconds:.2f} s, reused in {reuse:.3f} s")
-    assert not again.built and again.dir == cache.dir
-    assert reuse < cache.build_seconds / 5
+    assert (
+        not again.built and again.dir == cache.dir
+    )  # reused, not encoded again (its speed: bench.train_data)
     for view in ("front", "tactile"):
         assert np.array_equal(again.array("chunk", view), cache.array("chunk", view))
 

@@ -33,6 +33,7 @@ from collect.kinematics import (
 )
 from tests.fakes import xarm_sdk
 from tests.fakes.xarm_sdk import FakeController
+from tests.waiting import wait_for
 
 IP = "127.0.0.1"
 ENABLE = [
@@ -76,13 +77,12 @@ def arm(box: FakeController) -> Iterator[XArm6]:
     device.close()
 
 
-def wait_for(condition: Callable[[], bool], timeout_s: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.005)
-    return False
+def returns(call: Callable[[], object], what: str, timeout_s: float = 30.0) -> None:
+    """`call` returns (run in a thread; a call still blocked after `timeout_s` fails the test, naming `what`)."""
+    caller = threading.Thread(target=call, daemon=True)
+    caller.start()
+    caller.join(timeout_s)
+    assert not caller.is_alive(), f"{what}: still blocked after {timeout_s:g} s"
 
 
 def latest(arm: XArm6) -> ArmState:
@@ -204,7 +204,7 @@ def test_joint_limits_and_the_workspace_hold_over_a_stream_of_commands(box: Fake
             time.sleep(0.01)
             return bool(tcp_pose(box.joints[:6])[2, 3] < floor + 0.002)
 
-        assert wait_for(push_down, timeout_s=20.0)
+        wait_for(push_down, timeout_s=20.0)
         for _ in range(20):  # and keep pushing
             push_down()
         for q in [c.values for c in box.motion_commands()]:
@@ -263,7 +263,7 @@ def test_controller_errors_surface_in_words_and_block_commands_until_resume(
     arm: XArm6, box: FakeController, code: int, words: str
 ) -> None:
     box.inject_error(code)
-    assert wait_for(lambda: arm.fault() is not None)
+    wait_for(lambda: arm.fault() is not None)
     fault = arm.fault()
     assert fault is not None and f"controller error {code}" in fault and words in fault and IP in fault
     assert "Release emergency stop" in fault
@@ -284,7 +284,7 @@ def test_controller_errors_surface_in_words_and_block_commands_until_resume(
 def test_a_controller_warning_is_a_note_in_words_and_stops_nothing(arm: XArm6, box: FakeController) -> None:
     with box.lock:
         box.warn_code = 11  # the controller's command cache is full
-    assert wait_for(lambda: any("controller warning 11" in n for n in arm.notes()))
+    wait_for(lambda: any("controller warning 11" in n for n in arm.notes()))
     (note,) = arm.notes()
     assert "commands arrive faster than the controller runs them" in note and IP in note
     assert arm.fault() is None and arm.command_joints(fresh(arm)) is not None
@@ -292,7 +292,7 @@ def test_a_controller_warning_is_a_note_in_words_and_stops_nothing(arm: XArm6, b
 
 def test_resume_with_the_red_button_pressed_says_to_release_it(arm: XArm6, box: FakeController) -> None:
     box.press_estop()
-    assert wait_for(lambda: arm.fault() is not None)
+    wait_for(lambda: arm.fault() is not None)
     assert "red emergency stop button" in (arm.fault() or "")
     with pytest.raises(DeviceError, match="release the red emergency stop button"):
         arm.resume()
@@ -314,17 +314,16 @@ def test_emergency_stop_from_another_thread_while_a_command_is_in_flight(
     arm: XArm6, box: FakeController
 ) -> None:
     here = fresh(arm)
-    box.command_delay_s = 1.0
+    box.command_gate = threading.Event()  # the command stays in flight until the gate opens
     result: list[object] = []
     sender = threading.Thread(target=lambda: result.append(arm.command_joints(here)))
     sender.start()
-    assert wait_for(lambda: len(box.motion_commands()) == 1)  # the command is in flight
-    t0 = time.monotonic()
-    arm.stop()
-    assert time.monotonic() - t0 < 0.3  # not blocked behind the command (which takes 1 s)
+    wait_for(lambda: len(box.motion_commands()) == 1, what="the command in flight")
+    returns(arm.stop, "the emergency stop, with a command in flight")  # not blocked behind the command
     assert len(box.emergency_stops) == 1 and sender.is_alive()
+    box.command_gate.set()
     sender.join()
-    box.command_delay_s = 0.0
+    box.command_gate = None
     assert box.state == 4
     assert arm.command_joints(here) is None and arm.command_pose(np.zeros(3), np.eye(3)) is None
     assert len(box.motion_commands()) == 1
@@ -380,9 +379,7 @@ def test_losing_the_link_stops_sending_and_read_names_the_ip(arm: XArm6, box: Fa
     assert IP in str(error.value) and "Ethernet cable" in str(error.value)
     assert arm.fault() is not None
     assert arm.command_joints(HOME_JOINTS) is None
-    t0 = time.monotonic()
-    arm.stop()  # nothing to send to; it must not hang on the dead link
-    assert time.monotonic() - t0 < 0.2
+    returns(arm.stop, "the emergency stop on a dead link")  # nothing to send to; it must not hang
     with pytest.raises(DeviceError, match=IP):
         arm.resume()
 
@@ -392,7 +389,7 @@ def test_a_silent_link_holds_commands_then_counts_as_lost(arm: XArm6, box: FakeC
     box.go_silent()
     time.sleep(driver.REPORT_SILENT_S + 0.05)
     assert arm.command_joints(HOME_JOINTS) is None and "no state report" in arm.last_error
-    assert wait_for(lambda: arm.fault() is not None)  # silent for a second, or three polls timed out
+    wait_for(lambda: arm.fault() is not None)  # silent for a second, or three polls timed out
     with pytest.raises(DeviceError, match=IP):
         while True:
             arm.read(timeout_s=0.2)
@@ -413,9 +410,10 @@ def test_the_gripper_shares_the_arms_connection_and_polls_in_its_own_loop(
     try:
         assert len(sdk.INSTANCES) == 1
         assert box.gripper_enabled and box.gripper_mode == 0 and box.gripper_speed == 5000.0
-        t0 = time.monotonic()
-        gripper.command(200.0)
-        assert time.monotonic() - t0 < 0.02  # never waits for a Modbus round trip (30 ms here)
+        box.modbus_gate = threading.Event()  # every Modbus round trip waits until the gate opens
+        returns(lambda: gripper.command(200.0), "a gripper command while Modbus is busy")  # never waits on it
+        box.modbus_gate.set()
+        box.modbus_gate = None
         samples = [gripper.read(timeout_s=1.0) for _ in range(12)]
         stamps = np.array([s.stamp.receive_ns for s in samples])
         rate = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9)
@@ -441,7 +439,7 @@ def test_a_gripper_fault_is_named_and_the_gripper_re_enabled(box: FakeController
         with pytest.raises(DeviceError, match="Gripper Large Motor Position Deviation"):
             for _ in range(100):
                 gripper.read()
-        assert wait_for(lambda: box.gripper_error == 0)  # cleared and re-enabled, as UFACTORY advises
+        wait_for(lambda: box.gripper_error == 0)  # cleared and re-enabled, as UFACTORY advises
         gripper.read()
     finally:
         gripper.close()
@@ -457,7 +455,7 @@ def test_free_drive_records_hand_moved_joints_and_drives_the_gripper_apart(
     assert box.mode == 2 and box.teach_sensitivity == 4
     moved = HOME_JOINTS + np.array([0.2, -0.1, 0.05, 0.0, 0.1, -0.3])
     assert box.hand_move(moved)
-    assert wait_for(lambda: np.allclose(arm.read().joints, moved))
+    wait_for(lambda: np.allclose(arm.read().joints, moved))
     state = arm.read()
     teleop.set_gripper(120.0)
     command = teleop.next_command(state, None, state.stamp.receive_ns)
@@ -483,9 +481,7 @@ def test_probe_of_an_absent_arm_fails_fast_with_what_to_check() -> None:
     closed.bind((IP, 0))
     port = closed.getsockname()[1]
     closed.close()  # nothing listens there
-    t0 = time.monotonic()
-    found = probe(IP, timeout_s=0.5, port=port)
-    assert time.monotonic() - t0 < 0.5
+    found = probe(IP, timeout_s=0.5, port=port)  # (how fast it gives up: bench, not here)
     assert found.kind == "arm" and found.ident == IP
     (problem,) = found.problems
     assert "cannot reach" in problem and "IP" in problem and "cable" in problem and "subnet" in problem
@@ -498,9 +494,7 @@ def test_another_device_at_the_ip_is_told_apart_quickly(
     monkeypatch.setattr(xarm_link, "CONTROL_PORT", ports.command_port)
     monkeypatch.setattr(xarm_link, "REPORT_PORT", ports.report_port)
     try:
-        t0 = time.monotonic()
         (problem,) = probe(IP, timeout_s=0.3).problems
-        assert time.monotonic() - t0 < 1.0
         assert "not the xArm's control box" in problem and "check the IP" in problem
         with pytest.raises(DeviceError, match="not the xArm's control box"):
             make_arm().open()
@@ -598,14 +592,12 @@ def test_a_rig_with_the_free_drive_input_binds_it_to_the_arm(box: FakeController
         teleop = rig.devices["teleop"]
         assert isinstance(teleop, FreeDriveTeleop)
         teleop.set_gripper(300.0)
-        assert wait_for(
-            lambda: rig.latest("teleop") is not None and box.gripper_target == 300.0, timeout_s=2.0
-        )
+        wait_for(lambda: rig.latest("teleop") is not None and box.gripper_target == 300.0, timeout_s=30.0)
         command = rig.latest("teleop")
         assert command is not None and command.sent_joints is not None  # type: ignore[union-attr]
         assert box.motion_commands() == []
         box.inject_error(22)  # a fault engages the rig's emergency stop, with the arm's words beside it
-        assert wait_for(lambda: rig.stopped and "controller error 22" in rig.errors.get("arm", ""))
+        wait_for(lambda: rig.stopped and "controller error 22" in rig.errors.get("arm", ""))
         rig.resume()
         assert not rig.stopped and box.mode == 2
     assert box.mode == 1  # the input released the arm when the rig closed
@@ -651,9 +643,9 @@ def test_the_app_drives_the_free_drive_gripper_and_shows_an_arm_fault(
         wait_until_live(s.rig)
         assert s.claim("tab")
         s.set_gripper("tab", 100.0)  # the app's slider reaches the free-drive input's gripper control
-        assert wait_for(lambda: box.gripper_target == 100.0)
+        wait_for(lambda: box.gripper_target == 100.0)
         box.inject_error(31)
-        assert wait_for(lambda: s.status().estopped and "collision" in s.status().errors.get("arm", ""))
+        wait_for(lambda: s.status().estopped and "collision" in s.status().errors.get("arm", ""))
         s.resume("tab")  # 'Release emergency stop' re-enables the arm
         status = s.status()
         assert not status.estopped and box.state < 4 and box.mode == 2
@@ -674,12 +666,12 @@ def test_the_apps_target_input_drives_the_real_arm_within_the_same_limits(
     with Rig(config) as rig:
         teleop = rig.devices["teleop"]
         assert isinstance(teleop, TargetTeleop)
-        assert wait_for(lambda: isinstance(rig.latest("arm"), ArmState))
+        wait_for(lambda: isinstance(rig.latest("arm"), ArmState))
         start = rig.latest("arm")
         assert isinstance(start, ArmState)
         goal = start.tcp_position + np.array([0.0, 0.3, 0.0])
         teleop.set_target(goal, start.tcp_rotation)
-        assert wait_for(lambda: len(box.motion_commands()) > 25, timeout_s=10.0)
+        wait_for(lambda: len(box.motion_commands()) > 25, timeout_s=10.0)
     sent = [c.values for c in box.motion_commands()]
     tcp = np.array([tcp_pose(q)[:3, 3] for q in sent])
     assert np.max(np.linalg.norm(np.diff(tcp, axis=0), axis=1)) <= arm_config.max_step_m + 1e-6
@@ -706,14 +698,14 @@ def test_an_arm_fault_while_recording_ends_the_episode_kept_and_marked(
         wait_until_live(s.rig)
         assert s.claim("tab")
         s.start("tab")
-        assert wait_for(lambda: s.status().counts.get("arm", 0) > 20)
+        wait_for(lambda: s.status().counts.get("arm", 0) > 20)
         box.inject_error(31)  # collision current: the controller stops the arm, the rig engages its stop
 
         def reviewed() -> bool:
             s.tick()
             return s.status().state == "review"
 
-        assert wait_for(reviewed, timeout_s=10.0)
+        wait_for(reviewed, timeout_s=10.0)
         review = s.status().review
         assert review is not None and review.stop_reason == "device_error"
         assert "the rig stopped the arm" in review.notes and "collision" in review.notes.lower()

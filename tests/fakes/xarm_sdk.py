@@ -16,9 +16,10 @@ It mimics what the driver can observe:
   hardware emergency stop is pressed, clean_error leaves error 1 in place;
 - motion: servo mode follows set_servo_angle_j targets at `joint_speed`; mode 7 solves IK for set_position;
   in mode 2 (free drive) only `hand_move()` (the operator's hand) moves the joints;
-- the gripper's Modbus calls take `gripper_delay_s` each;
+- the gripper's Modbus calls take `gripper_delay_s` each, and wait for `modbus_gate` when one is set;
 - failures: inject_error(code), press_estop(), unplug() (the link closes), go_silent() (no reports, every call
-  times out), command_delay_s (a motion command in flight);
+  times out), command_delay_s or command_gate (a motion command in flight for that long, or until the
+  test sets the gate: what a test controls, however slow the machine);
 - a record of every motion command (`commands`), every call by name (`calls`) and every emergency stop.
 
 `install(monkeypatch)` puts this module in sys.modules as `xarm` and `xarm.wrapper`; `controller(ip)` is the
@@ -43,6 +44,9 @@ import pytest
 from collect.geometry import rpy_matrix, transform
 from collect.kinematics import HOME_JOINTS, JOINT_LIMITS, IKError, flange_pose, ik
 
+GATE_TIMEOUT_S = (
+    60.0  # a gated call gives up after this (a test that forgot to open its gate fails, not hangs)
+)
 NOT_CONNECTED, HAS_ERROR, TIMEOUT, NOT_READY, OUT_OF_RANGE, END_EFFECTOR_FAULT = -1, 1, 3, 9, -8, 102
 
 CONTROLLERS: dict[str, FakeController] = {}
@@ -144,7 +148,9 @@ class FakeController:
         self.report_hz = 100.0
         self.joint_speed = 3.0  # rad/s: servo mode runs to the latest target at full speed
         self.command_delay_s = 0.0
+        self.command_gate: threading.Event | None = None  # a motion command in flight until it is set
         self.gripper_delay_s = 0.01  # one Modbus transaction through the arm
+        self.modbus_gate: threading.Event | None = None  # every Modbus call waits until it is set
         self.gripper_position = 850.0
         self.gripper_target = 850.0
         self.gripper_enabled = False
@@ -580,6 +586,8 @@ class XArmAPI:
                 c.commands.append(Command(time.monotonic(), "servo_j", q[:6].copy()))
             if c.command_delay_s:
                 time.sleep(c.command_delay_s)  # in flight
+            if c.command_gate is not None:
+                c.command_gate.wait(GATE_TIMEOUT_S)
             with c.lock:
                 code = self._motion_code()
                 if code == 0 and c.mode == 1:
@@ -637,6 +645,8 @@ class XArmAPI:
     def _modbus(self, name: str, fn: Callable[[], Any], *, getter: bool = False) -> Any:
         def slow() -> Any:
             time.sleep(self.c.gripper_delay_s)
+            if self.c.modbus_gate is not None:
+                self.c.modbus_gate.wait(GATE_TIMEOUT_S)
             with self.c.lock:
                 return fn()
 
