@@ -12,8 +12,10 @@ user would run them, each resumable (rerunning skips what is done and valid, and
    scripted operator, touch-aware on the fragile chip), scene seeds `seed * 100003 + index` with `--seed`
    (never the evaluation seeds, which start at 1000000);
 2. convert: all demos into one LeRobot dataset (both tasks, conditioned on their instructions);
-3. train: stage I then stage II per model variant, each stage for `--minutes-per-stage` of wall time (the
-   trainer is stopped with Ctrl-C at the deadline and saves its checkpoint) or `--steps`, whichever comes first.
+3. train: stage I then stage II per model variant, each stage for `--minutes-per-stage` of wall time from its
+   first step (the trainer is stopped with Ctrl-C at the deadline and saves its checkpoint) or `--steps`,
+   whichever comes first; the latent cache a stage builds before its first step is timed apart (the table's
+   "+N min cache"), as the learned VAE is: it is built once and every later stage reuses it.
    Variants share what they can: no force regularisation reuses VTAM's stage I, late fusion vision-only's;
 4. eval: `--trials` trials per task variant and model variant with the `vtam eval` protocol at 1 Hz
    replanning, on evaluation seeds 1000000 + k;
@@ -85,7 +87,8 @@ class Args:
     trials: int = 20  # per task variant and model variant
     trial_seconds: float = 40.0
     preset: str = "cpu"  # the trainer's preset for every variant (its ablations are applied with --ablation)
-    minutes_per_stage: float = 17.0  # wall time of each training stage
+    # training wall time of each stage, from its first step (the latent cache built before it is timed apart)
+    minutes_per_stage: float = 17.0
     steps: int = 1_000_000  # a stage also ends after this many steps
     replan_s: float = 1.0  # the paper's 1 Hz inference
     # the sim cameras' size for demos and trials (work/rig.toml): the cpu preset sees 64x64 and ACT the dataset's
@@ -131,8 +134,11 @@ class StageRecord:
 
     checkpoint: str
     steps: int
-    wall_s: float
+    wall_s: float  # training: from the trainer's first step to its end (the --minutes-per-stage budget)
     stopped_by: str  # "time" or "steps"
+    prep_s: float = (
+        0.0  # before the first step: the latent cache (built once, reused by later stages), set-up
+    )
 
 
 @dataclass
@@ -340,6 +346,11 @@ def train_stage(args: Args, variant: Variant, stage: int) -> StageRecord:
     stopped_by = "steps"
     t0 = time.monotonic()
     desc = f"train {run_dir.parent.name} stage {stage}"
+    before = logged_steps(run_dir)  # a resumed run's metrics go on from its checkpoint's step
+    started: float | None = (
+        None  # when the trainer logged a step: the budget runs from there, not through the
+    )
+    # latent cache it builds first (on 100 demos a quarter of an hour on 2 cores, once for every stage)
     with log.open("a") as out, tqdm(total=round(budget), desc=desc, unit="s") as bar:
         out.write(f"$ {' '.join(cmd)}\n")
         out.flush()
@@ -347,20 +358,25 @@ def train_stage(args: Args, variant: Variant, stage: int) -> StageRecord:
         interrupted = False
         while child.poll() is None:
             time.sleep(2.0)
-            elapsed = time.monotonic() - t0
+            step = logged_steps(run_dir)
+            if started is None and step > before:
+                started = time.monotonic()
+            elapsed = 0.0 if started is None else time.monotonic() - started
             bar.n = min(round(elapsed), bar.total)
-            bar.set_postfix(step=logged_steps(run_dir))
+            bar.set_postfix(step=step, prep=f"{(started or time.monotonic()) - t0:.0f}s")
             if elapsed >= budget and not interrupted:
                 os.killpg(child.pid, signal.SIGINT)  # Ctrl-C: the trainer finishes the step and saves
                 interrupted, stopped_by = True, "time"
-        wall = spent + time.monotonic() - t0
+        end = time.monotonic()
+        wall = spent + (end - started if started is not None else 0.0)
+        prep = (started if started is not None else end) - t0
     run_dir.mkdir(parents=True, exist_ok=True)
     write_json_atomic(spent_path, {"wall_s": wall})
     checkpoint = latest_checkpoint(run_dir)
     if checkpoint is None or (child.returncode != 0 and not interrupted):
         tail = "\n".join(log.read_text().splitlines()[-15:])
         raise SystemExit(f"error: {desc} failed ({child.returncode}); see {log}:\n{tail}")
-    record = StageRecord(str(checkpoint), int(checkpoint.name.removeprefix("step_")), wall, stopped_by)
+    record = StageRecord(str(checkpoint), int(checkpoint.name.removeprefix("step_")), wall, stopped_by, prep)
     write_json_atomic(run_dir / "bench-stage.json", asdict(record))
     return record
 
@@ -550,7 +566,10 @@ def tables(args: Args, stages: dict[tuple[str, int], StageRecord], cells: list[C
         causes = ", ".join(f"{n} {k}" for k, n in Counter(c.causes).most_common()) or "none"
 
         def stage(s: StageRecord | None) -> str:
-            return "-" if s is None else f"{s.steps} steps, {s.wall_s / 60:.0f} min"
+            if s is None:
+                return "-"
+            prep = f" (+{s.prep_s / 60:.0f} min cache)" if s.prep_s >= 60 else ""
+            return f"{s.steps} steps, {s.wall_s / 60:.0f} min{prep}"
 
         latency = "-" if c.latency_ms is None else f"{c.latency_ms:.0f} ms"
         held = "-" if c.held is None else f"{c.held:.1f}%"

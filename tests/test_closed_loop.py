@@ -41,6 +41,7 @@ def test_the_bench_runs_every_phase_and_resumes_without_redoing_any(tmp_path: Pa
     stage1, stage2 = (stage_record(work / "runs" / "vtam" / f"stage{k}") for k in (1, 2))
     assert stage1 is not None and stage2 is not None
     assert stage1.steps == stage2.steps == 2 and stage1.stopped_by == "steps"
+    assert stage1.prep_s > 0 and stage1.wall_s >= 0  # the latent cache's time is kept apart from training's
     stage2_config = json.loads((Path(stage2.checkpoint) / "config.json").read_text())
     assert json.dumps(stage2_config).count("stage1") >= 1  # stage II started from this bench's stage I
     trials = trial_sidecars(work / "eval" / "pick_place_chip_fragile" / "vtam")
