@@ -180,6 +180,21 @@ def test_a_cpu_run_carries_its_vae_and_its_ema_to_the_policy(tiny_dataset: Path,
     assert np.isnan(chunk.force).all(), "vision-only predicts no force: it says so rather than inventing one"
 
 
+def test_a_resumed_run_keeps_its_vae_when_the_checkpoint_it_resumed_is_pruned(
+    tiny_dataset: Path, tmp_path: Path
+) -> None:
+    run, cache = tmp_path / "s1", tmp_path / "cache"
+    train(shrunk(tiny_dataset, run, steps=1, cache_dir=cache), log=lambda line: None)
+    first = resolve_checkpoint(run)
+    # resumed to step 5, saving every step: the retention (the last 3) deletes the checkpoint it resumed from
+    resumed = shrunk(tiny_dataset, run, steps=5, checkpoint_every=1, resume=True, cache_dir=cache)
+    last = train(resumed, log=lambda line: None)
+    assert not first.exists() and last.name == "step_000005"
+    assert (last / "vae" / "config.json").is_file()
+    _, description = read_checkpoint(last)
+    assert Path(description["config"]["vae_path"]) == run / "vae"  # the run's own copy, not a pruned folder
+
+
 def test_ema_resumes_exactly(tiny_dataset: Path, tmp_path: Path) -> None:
     def tiny(out: Path, **overrides: object) -> TrainConfig:
         config = dataclasses.replace(preset("tiny"), dataset=tiny_dataset, out=out, checkpoint_every=2)

@@ -482,11 +482,27 @@ def _with_learned_vae(config: TrainConfig, log: Any) -> TrainConfig:
         carried = checkpoint_vae(Path(stands_on))
         if carried is not None:
             log(f"learned VAE: the one {resolve_checkpoint(Path(stands_on))} was trained with")
-            return dataclasses.replace(config, vae_path=carried)
+            return dataclasses.replace(config, vae_path=_own_vae(carried, Path(config.out)))
     assert config.dataset is not None
     report = train_autoencoder(config, check_dataset(config, config.dataset), cache_folder(config), log=log)
     log(report.summary())
     return dataclasses.replace(config, vae_path=report.folder)
+
+
+def _own_vae(carried: Path, run: Path) -> Path:
+    """The run's own copy of the learned VAE a checkpoint carries (<run>/vae, hard links): every checkpoint it
+    saves copies the VAE from there, never from the checkpoint it stood on, which the run's own retention (keep
+    the last 3) or a rerun of the run it came from may delete (a resumed stage I failed its next save so)."""
+    own = run / VAE_FOLDER
+    if carried.resolve() == own.resolve():
+        return own
+    staged = run / f".{VAE_FOLDER}.tmp-{os.getpid()}"
+    shutil.rmtree(staged, ignore_errors=True)
+    run.mkdir(parents=True, exist_ok=True)
+    shutil.copytree(carried, staged, copy_function=_link_or_copy, ignore=shutil.ignore_patterns("*.png"))
+    shutil.rmtree(own, ignore_errors=True)
+    os.replace(staged, own)
+    return own
 
 
 def _rng_state() -> dict[str, Any]:
