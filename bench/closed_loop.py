@@ -309,16 +309,28 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
     return steps[-1] if steps else None
 
 
-def logged_steps(run_dir: Path) -> int:
+def metrics_size(run_dir: Path) -> int:
+    try:
+        return (run_dir / "metrics.jsonl").stat().st_size
+    except OSError:
+        return 0
+
+
+def logged_steps(run_dir: Path, since: int = 0) -> int:
+    """The step of the trainer's latest metrics line written past byte `since` (0: none). A resumed run logs on
+    from its checkpoint's step, below what a killed run may have logged past it, so only new lines count."""
     last = 0
     try:
-        for line in (run_dir / "metrics.jsonl").read_text().splitlines():
-            try:
-                last = max(last, int(json.loads(line).get("step", 0)))
-            except (ValueError, AttributeError):
-                continue  # a line a killed run left half-written
+        with (run_dir / "metrics.jsonl").open("rb") as f:
+            f.seek(since)
+            lines = f.read().decode(errors="replace").splitlines()
     except OSError:
-        pass
+        return 0
+    for line in lines:
+        try:
+            last = int(json.loads(line).get("step", 0))
+        except (ValueError, AttributeError):
+            continue  # a line a killed run left half-written
     return last
 
 
@@ -346,7 +358,7 @@ def train_stage(args: Args, variant: Variant, stage: int) -> StageRecord:
     stopped_by = "steps"
     t0 = time.monotonic()
     desc = f"train {run_dir.parent.name} stage {stage}"
-    before = logged_steps(run_dir)  # a resumed run's metrics go on from its checkpoint's step
+    since = metrics_size(run_dir)  # what earlier sittings logged: only this run's lines start its clock
     started: float | None = (
         None  # when the trainer logged a step: the budget runs from there, not through the
     )
@@ -358,8 +370,8 @@ def train_stage(args: Args, variant: Variant, stage: int) -> StageRecord:
         interrupted = False
         while child.poll() is None:
             time.sleep(2.0)
-            step = logged_steps(run_dir)
-            if started is None and step > before:
+            step = logged_steps(run_dir, since)
+            if started is None and step > 0:
                 started = time.monotonic()
             elapsed = 0.0 if started is None else time.monotonic() - started
             bar.n = min(round(elapsed), bar.total)
