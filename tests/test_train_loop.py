@@ -68,6 +68,21 @@ def test_resume_gives_the_same_next_steps(dataset: Path, tmp_path: Path) -> None
     assert description["step"] == 6
 
 
+def test_an_interrupted_stage_two_resumes_without_init(dataset: Path, tmp_path: Path) -> None:
+    # --resume continues a stage-II run from its own checkpoint (backbone and expert); --init starts one
+    s1 = train(tiny(dataset, tmp_path / "s1", steps=1), log=lambda line: None)
+    stage2 = tiny(dataset, tmp_path / "s2", stage=2, init=s1, steps=2, checkpoint_every=2)
+    first = train(stage2, log=lambda line: None)
+    resumed = dataclasses.replace(stage2, init=None, resume=True, steps=4)
+    last = train(resumed, log=lambda line: None)
+    _, description = read_checkpoint(last)
+    assert description["step"] == 4 and description["stage"] == 2
+    before, after = load_file(str(first / "model.safetensors")), load_file(str(last / "model.safetensors"))
+    backbone = [k for k in before if k.startswith("backbone.")]
+    assert backbone and all(torch.equal(before[k], after[k]) for k in backbone)  # still stage I's, frozen
+    assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith("expert."))
+
+
 def test_the_command_line_contract(dataset: Path, tmp_path: Path) -> None:
     vtam = [sys.executable, "-m", "vtam", "train", "--preset", "tiny", "--dataset", str(dataset)]
     one = subprocess.run(

@@ -232,7 +232,7 @@ class TrainConfig:
             )
         if len(self.data.views) > self.model.max_views:
             raise ConfigError(f"{len(self.data.views)} views but model.max_views = {self.model.max_views}")
-        if self.stage == 2 and self.init is None:
+        if self.stage == 2 and self.init is None and not self.resume:  # a resumed run carries its backbone
             raise ConfigError("stage 2 trains on a stage-1 backbone: pass --init RUN_DIR/checkpoints/step_N")
         if self.resume and self.init is not None:
             raise ConfigError("cannot --resume and --init at once: resume continues a run, init starts one")
