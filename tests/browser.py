@@ -72,7 +72,10 @@ def field(page: Any, label: str) -> Any:
 
 
 def screenshot(page: Any, name: str) -> Path:
+    """Save `page` as build/test-artifacts/<name>.png. The page is brought to the front first: Chromium paints
+    no frames in a background tab, and a screenshot of one waits (for its fonts) until it times out."""
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     path = ARTIFACTS / f"{name}.png"
+    page.bring_to_front()
     page.screenshot(path=str(path), timeout=120_000)
     return path

@@ -47,6 +47,30 @@ def app(tmp_path_factory: pytest.TempPathFactory) -> Iterator[App]:
         yield running
 
 
+@pytest.fixture(autouse=True)
+def idle_afterwards(request: pytest.FixtureRequest) -> Iterator[None]:
+    """Each test that used the module's app leaves it idle, so a test that fails mid-recording fails alone
+    instead of handing its recording to the next test (the session is the module's, its tests run in any order)."""
+    yield
+    if "app" not in request.fixturenames:
+        return
+    app: App = request.getfixturevalue("app")
+    session = app.session
+    status = session.status()
+    if status.state == "idle":
+        return
+    me = status.controller or "test-teardown"  # the tab in control, or (none holds it) the teardown itself
+    session.claim(me)
+    if status.state in ("countdown", "recording"):
+        session.stop(me)
+    wait_for(lambda: session.status().state in ("idle", "review"), 60, what="the stopped recording's review")
+    if session.status().state == "review":
+        session.discard(me)
+    wait_for(lambda: session.status().state == "idle", 60, what="the app back to idle")
+    if me == "test-teardown":
+        session.release(me)
+
+
 @pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
     with chromium() as context:
@@ -158,6 +182,7 @@ def test_a_second_tab_watches_and_a_reload_shows_the_recording(app: App, page: A
     assert status.state == "recording" and status.counts["front"] > 0  # ... which never stopped
     screenshot(watcher, "record-watcher")
     watcher.close()  # two pages rendering WebGL in software starve each other on this machine
+    page.bring_to_front()
     # the reloaded tab is a new client: it holds control only if the old connection had closed when it came
     # up, otherwise it watches until the operator takes control
     take = button(page, "Take control")
