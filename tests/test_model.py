@@ -305,6 +305,27 @@ def test_late_fusion_uses_tactile_tokens() -> None:
         model.stage2_loss({k: x for k, x in batch.items() if k != "tactile"})
 
 
+@pytest.mark.parametrize("positions", [False, True])
+def test_the_expert_knows_where_a_backbone_token_is_only_with_token_positions(positions: bool) -> None:
+    """Cross-attention reads the backbone's tokens as a set: swapping two tokens' hidden states (the chip seen
+    in another cell) changes nothing for the expert, unless it adds where each token is
+    (`model.expert_token_positions`, the cpu preset's choice)."""
+    model = build(variant(expert_token_positions=positions)).eval()
+    batch = make_batch(TINY)
+    hidden = model.backbone_features(batch)
+    swapped = [h[:, [1, 0, *range(2, h.shape[1])]] for h in hidden]  # the first two tokens trade places
+    b, horizon = batch["actions"].shape[:2]
+    noisy = torch.randn(b, horizon, 26, generator=torch.Generator().manual_seed(1))
+    timestep = torch.full((b,), 500.0)
+    with torch.no_grad():
+        out, out_swapped = (model.expert(noisy, batch["state"], timestep, h) for h in (hidden, swapped))
+    assert torch.allclose(out, out_swapped, atol=1e-5) != positions
+    assert (model.expert.video_positions is not None) == positions
+    assert (
+        "video_positions" not in model.state_dict()
+    )  # a fixed code, not a weight: checkpoints are unchanged
+
+
 def test_activation_checkpointing_gives_the_same_gradients() -> None:
     batch = make_batch(TINY)
     grads = []

@@ -53,6 +53,11 @@ class ModelConfig:
     max_views: int = 3  # size of the learned view embedding table
     expert_width: int = 512  # action expert hidden size
     expert_heads: int = 16
+    # The expert adds a fixed sin-cos position (view, latent frame, row, column) to every backbone token it
+    # cross-attends to. GE-Act's expert has none: its backbone's RoPE rotates queries and keys only, so a token's
+    # hidden state says what is there but hardly where, which a large pretrained backbone can afford and a small
+    # one trained for minutes cannot (the cpu preset's policy barely told chip positions apart without it).
+    expert_token_positions: bool = False
     # "ltx": LTX-Video's VAE from --vae-path (32x spatial, 8x temporal); "tiny": randomly initialised, for
     # tests (8x, 4x); "learned": a small VAE trained on the dataset's own frames first (train/autoencoder.py;
     # 16x, 4x), since no pretrained weights can be downloaded here
@@ -315,6 +320,9 @@ def _cpu() -> TrainConfig:
     * lr 5e-4 with 200 warm-up steps in both stages (paper 3e-4 / 5e-5 over 1000): a few thousand steps, not 50k;
     * one torch thread (`threads`), since the 2 cores are shared with the simulator, the app or another run;
     * EMA 0.995 of the weights (the paper names none): it smooths the last few hundred of a short run's steps;
+    * the expert knows where each backbone token is (`model.expert_token_positions`; GE-Act's does not): with
+      a backbone trained for minutes, the policy's first chunk from the home pose barely depended on where the
+      chip lay (bench/closed_loop.py's first runs: the base joint's target shrunk ~3x toward the demos' mean);
     * its VAE trains 2000 steps first (`autoencoder`; 0.25 / 0.6 s a step on 1- / 5-frame clips), once per dataset;
     * colour jitter stays off (the sim's lighting and colours never change, and each jittered copy would
       add a full encode of the camera views to the cache build); no random shift (a cell is 16 px at 64x64).
@@ -338,6 +346,7 @@ def _cpu() -> TrainConfig:
             cross_view_every=2,
             expert_width=128,
             expert_heads=4,
+            expert_token_positions=True,
             vae="learned",
         ),
         data=DataConfig(

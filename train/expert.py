@@ -3,6 +3,8 @@
 Tokens: a condition token c = [0_(7+3); s_t] (timestep 0, dropped from the output), then H noisy tokens
 z_t = [action 7; force 3; state 16]. Block i self-attends over these tokens (1-D RoPE), cross-attends to the
 output of backbone block i (all views concatenated), and, under late fusion, to the tactile latent tokens.
+With `model.expert_token_positions` each backbone token carries a fixed sin-cos code of where it is (view,
+latent frame, row, column) into that cross-attention (`token_positions`).
 """
 
 from __future__ import annotations
@@ -17,6 +19,19 @@ from torch.utils.checkpoint import checkpoint
 from train.config import ACTION_DIM, FORCE_DIM, STATE_DIM, ModelConfig
 
 CHUNK_CHANNELS = ACTION_DIM + FORCE_DIM + STATE_DIM  # 26: [action; force; state] per step
+
+
+def token_positions(grid: tuple[int, int, int, int], width: int) -> Tensor:
+    """(V*T*h*w, width) sin-cos codes of the backbone's tokens, in its order (view, latent frame, row, column).
+
+    Each of the four coordinates gets a quarter of the channels (sines and cosines of 10000^(-2k/d)-spaced
+    frequencies, as in the Transformer's position encoding); channels left over are zero."""
+    quarter = (width // 8) * 2
+    coords = torch.cartesian_prod(*(torch.arange(n, dtype=torch.float32) for n in grid))  # (L, 4)
+    freqs = 10000.0 ** (-torch.arange(quarter // 2, dtype=torch.float32) / max(quarter // 2, 1))
+    angles = coords[:, :, None] * freqs  # (L, 4, quarter/2)
+    codes = torch.cat([angles.sin(), angles.cos()], dim=-1).flatten(1)  # (L, 4 * quarter)
+    return torch.nn.functional.pad(codes, (0, width - codes.shape[1]))
 
 
 class ExpertBlock(nn.Module):
@@ -45,14 +60,19 @@ class ExpertBlock(nn.Module):
         temb: Tensor,
         rope: tuple[Tensor, Tensor],
         tactile: Tensor | None = None,
+        video_positions: Tensor | None = None,
     ) -> Tensor:
-        """x: (B, 1+H, width); video: (B, L_v, video_width); temb: (B, 1+H, 6*width); tactile (B, L_t, width)."""
+        """x: (B, 1+H, width); video: (B, L_v, video_width); temb: (B, 1+H, 6*width); tactile (B, L_t, width);
+        video_positions (L_v, width), added to the projected video tokens."""
         b, n, _ = x.shape
         mods = self.scale_shift_table[None, None] + temb.reshape(b, n, 6, -1)
         shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp = mods.unbind(dim=2)
         x = x + gate_msa * self.attn1(self.norm1(x) * (1 + scale_msa) + shift_msa, image_rotary_emb=rope)
         query = self.norm2(x)
-        x = x + self.attn2(query, encoder_hidden_states=self.video_proj(video))
+        keys = self.video_proj(video)
+        if video_positions is not None:
+            keys = keys + video_positions
+        x = x + self.attn2(query, encoder_hidden_states=keys)
         if self.attn_tactile is not None and tactile is not None:
             x = x + self.attn_tactile(query, encoder_hidden_states=tactile)
         return x + gate_mlp * self.ff(self.norm3(x) * (1 + scale_mlp) + shift_mlp)
@@ -65,11 +85,28 @@ class ActionExpert(nn.Module):
         model: the model config (depth = model.layers, width = model.expert_width, model.expert_heads).
         horizon: the action chunk length H (sets the RoPE position scale).
         tactile_channels: latent channels of the tactile tokens under late fusion; None without it.
+        video_grid: (views, latent frames, rows, columns) of the backbone's tokens; needed (and used) only with
+            `model.expert_token_positions`.
     """
 
-    def __init__(self, model: ModelConfig, horizon: int, *, tactile_channels: int | None = None) -> None:
+    video_positions: Tensor | None  # (L_v, width), a non-persistent buffer
+
+    def __init__(
+        self,
+        model: ModelConfig,
+        horizon: int,
+        *,
+        tactile_channels: int | None = None,
+        video_grid: tuple[int, int, int, int] | None = None,
+    ) -> None:
         super().__init__()
         width = model.expert_width
+        if model.expert_token_positions and video_grid is None:
+            raise ValueError("model.expert_token_positions needs the backbone's video_grid (V, T, h, w)")
+        positions = (
+            token_positions(video_grid, width) if model.expert_token_positions and video_grid else None
+        )
+        self.register_buffer("video_positions", positions, persistent=False)
         self.activation_checkpointing = model.activation_checkpointing
         self.proj_in = nn.Linear(CHUNK_CHANNELS, width)
         self.time_embed = AdaLayerNormSingle(width, use_additional_conditions=False)
@@ -127,11 +164,16 @@ class ActionExpert(nn.Module):
             self.tactile_proj(tactile) if self.tactile_proj is not None and tactile is not None else None
         )
 
+        positions = self.video_positions
+        if positions is not None and positions.shape[0] != video_hidden[0].shape[1]:
+            raise ValueError(
+                f"{video_hidden[0].shape[1]} backbone tokens for the expert's {positions.shape[0]} positions"
+            )
         for block, video in zip(self.blocks, video_hidden, strict=True):
             if self.activation_checkpointing and torch.is_grad_enabled():
-                x = checkpoint(block, x, video, temb, rope, tactile_tokens, use_reentrant=False)
+                x = checkpoint(block, x, video, temb, rope, tactile_tokens, positions, use_reentrant=False)
             else:
-                x = block(x, video, temb, rope, tactile_tokens)
+                x = block(x, video, temb, rope, tactile_tokens, positions)
 
         shift, scale = (self.scale_shift_table[None, None] + embedded[:, :, None]).unbind(dim=2)
         out = self.proj_out(self.norm_out(x) * (1 + scale) + shift)

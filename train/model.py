@@ -45,6 +45,14 @@ def shift_sigmas(sigma: Tensor, shift: float) -> Tensor:
     return shift * sigma / (1 + (shift - 1) * sigma)
 
 
+def video_grid(config: TrainConfig) -> tuple[int, int, int, int]:
+    """(views, latent frames, rows, columns) of the backbone's tokens: memory frames, then the future chunk."""
+    d, m = config.data, config.model
+    frames = d.memory_frames + 1 + (d.future_frames - 1) // m.temporal_compression
+    c = m.spatial_compression
+    return len(d.views), frames, d.height // c, d.width // c
+
+
 def _masked_mse(pred: Tensor, target: Tensor, weight: Tensor) -> Tensor:
     """Mean of (pred - target)^2 over the entries where weight = 1; weight broadcasts to pred."""
     weight = weight.expand_as(pred)
@@ -67,7 +75,9 @@ class VTAM(nn.Module):
         self.shift = shift
         self.backbone = MultiViewBackbone(config.model, [VIEWS.index(view) for view in config.data.views])
         late = config.model.latent_channels if config.data.tactile_at_action_head else None
-        self.expert = ActionExpert(config.model, config.data.action_horizon, tactile_channels=late)
+        self.expert = ActionExpert(
+            config.model, config.data.action_horizon, tactile_channels=late, video_grid=video_grid(config)
+        )
 
     def _tactile(self, batch: dict[str, Tensor]) -> Tensor | None:
         """Late fusion's tactile tokens (B, L_t, C); a missing key is an error, not a silent vision-only run."""
