@@ -164,16 +164,16 @@ class ActionExpert(nn.Module):
             self.tactile_proj(tactile) if self.tactile_proj is not None and tactile is not None else None
         )
 
-        positions = self.video_positions
-        if positions is not None and positions.shape[0] != video_hidden[0].shape[1]:
+        where = self.video_positions
+        if where is not None and where.shape[0] != video_hidden[0].shape[1]:
             raise ValueError(
-                f"{video_hidden[0].shape[1]} backbone tokens for the expert's {positions.shape[0]} positions"
+                f"{video_hidden[0].shape[1]} backbone tokens for the expert's {where.shape[0]} positions"
             )
         for block, video in zip(self.blocks, video_hidden, strict=True):
             if self.activation_checkpointing and torch.is_grad_enabled():
-                x = checkpoint(block, x, video, temb, rope, tactile_tokens, positions, use_reentrant=False)
+                x = checkpoint(block, x, video, temb, rope, tactile_tokens, where, use_reentrant=False)
             else:
-                x = block(x, video, temb, rope, tactile_tokens, positions)
+                x = block(x, video, temb, rope, tactile_tokens, where)
 
         shift, scale = (self.scale_shift_table[None, None] + embedded[:, :, None]).unbind(dim=2)
         out = self.proj_out(self.norm_out(x) * (1 + scale) + shift)
