@@ -40,6 +40,7 @@ from collect.session import wait_until_live
 from collect.sim.render import CameraModel
 from dataset.episode import read_episode
 from tests.fakes import pyrealsense2 as fake_rs
+from tests.waiting import wait_for
 
 SMALL = {"width": 64, "height": 48}
 SETTINGS = RecorderSettings(min_free_bytes=1 << 20, planned_margin=0, reserve_bytes=1 << 20)
@@ -317,7 +318,7 @@ def test_each_episode_starts_with_the_camera_calibrations(camera: fake_rs.FakeCa
         calibrations = rig.calibrations()
         assert set(calibrations) == {"front", "wrist"}  # the RealSense and the simulated camera
         recorder.start(path, EpisodeInfo(episode_id="e", task="t"), calibrations=calibrations)
-        time.sleep(0.8)
+        wait_for(lambda: recorder.counts().get("front", 0) > 10, 60, what="11 recorded front frames")
         result = recorder.stop()
     assert result.counts["front"] > 10
     got: dict[str, list[bytes]] = {}
@@ -378,12 +379,11 @@ def test_an_unplugged_camera_ends_the_episode_which_is_kept_and_marked(
         wait_until_live(session.rig)
         assert session.claim("tab")
         session.start("tab")
-        time.sleep(0.6)
+        wait_for(lambda: session.status().counts.get("front", 0) > 5, 60, tick=session, what="6 front frames")
         camera.unplug()
-        deadline = time.monotonic() + 10.0
-        while session.status().state != "review" and time.monotonic() < deadline:
-            session.tick()
-            time.sleep(0.02)
+        wait_for(
+            lambda: session.status().state == "review", 60, tick=session, what="the review after the unplug"
+        )
         status = session.status()
         review = status.review
         assert review is not None, "the episode did not stop after the camera was unplugged"

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -24,6 +24,7 @@ from collect.geometry import rot_z
 from collect.kinematics import DEFAULT_WORKSPACE
 from collect.rig import Rig
 from tests.fakes import pyspacemouse as fake
+from tests.waiting import wait_for
 
 DOWN = np.diag([1.0, -1.0, -1.0])  # the tool pointing at the table
 START = np.array([0.35, 0.0, 0.25])
@@ -65,14 +66,6 @@ def grip(target: float) -> GripperState:
     return GripperState(stamp=Stamp(0, 0, 0), position=target, target=target)
 
 
-def wait_until(condition: Callable[[], object], timeout_s: float = 3.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError("condition not met in time")
-        time.sleep(0.002)
-
-
 def cfg(**options: object) -> SpaceMouseConfig:
     """A config whose input never goes stale by accident: the synthetic ticks run much faster than the fake's
     real-time reports arrive, so a second of synthetic time can pass between two reports."""
@@ -98,7 +91,7 @@ def deflect(teleop: SpaceMouseTeleop, hid: fake.FakeHid, **axes: float) -> None:
         sample = teleop.latest()
         return sample is not None and np.allclose(sample.axes, expected, atol=1e-9)
 
-    wait_until(seen)
+    wait_for(seen, 60, what="the first report")
 
 
 class Driver:
@@ -129,7 +122,7 @@ def test_noise_below_the_deadband_never_moves_the_target(sdk: object) -> None:
     hid = fake.plug(noise=0.07)  # a hand resting on the cap: below the 0.08 deadband
     clock = Clock()
     with opened(cfg(), clock) as teleop:
-        wait_until(lambda: (s := teleop.latest()) is not None and s.seq > 20)
+        wait_for(lambda: (s := teleop.latest()) is not None and s.seq > 20, 60, what="21 reports")
         drive = Driver(teleop, clock)
         peak = 0.0
         for _ in range(60):
@@ -285,7 +278,11 @@ def test_a_stalled_link_holds_the_arm(sdk: object) -> None:
         assert commands[-1].meta["input"] == "stale"
         assert np.array_equal(commands[-1].tcp_position, commands[-2].tcp_position)
         hid.silent = False
-        wait_until(lambda: (s := teleop.latest()) is not None and s.receive_ns == clock())
+        wait_for(
+            lambda: (s := teleop.latest()) is not None and s.receive_ns == clock(),
+            60,
+            what="a report stamped by the injected clock",
+        )
         assert drive.tick().meta["input"] == "active"
 
 
@@ -298,13 +295,19 @@ def test_held_buttons_close_and_open_the_gripper_at_gripper_speed(sdk: object) -
         drive.gripper = grip(850.0)
         assert drive.tick().gripper == 850.0
         hid.press(0)  # LEFT closes
-        wait_until(lambda: (s := teleop.latest()) is not None and s.buttons[0] == 1)
+        wait_for(
+            lambda: (s := teleop.latest()) is not None and s.buttons[0] == 1, 60, what="button 0 pressed"
+        )
         assert drive.run(0.5)[-1].gripper == pytest.approx(850.0 - 300.0)
         hid.let_go(0)
-        wait_until(lambda: (s := teleop.latest()) is not None and s.buttons[0] == 0)
+        wait_for(
+            lambda: (s := teleop.latest()) is not None and s.buttons[0] == 0, 60, what="button 0 released"
+        )
         assert drive.run(0.5)[-1].gripper == pytest.approx(550.0)  # released: it stays
         hid.press(1)  # RIGHT opens, up to fully open
-        wait_until(lambda: (s := teleop.latest()) is not None and s.buttons[1] == 1)
+        wait_for(
+            lambda: (s := teleop.latest()) is not None and s.buttons[1] == 1, 60, what="button 1 pressed"
+        )
         assert drive.run(1.0)[-1].gripper == 850.0
 
 
@@ -314,7 +317,11 @@ def test_fixed_and_toggle_buttons_and_clicks_between_ticks(sdk: object) -> None:
 
     def clicked(teleop: SpaceMouseTeleop, button: int, count: int) -> None:
         hid.click(button)  # pressed and released before the next tick
-        wait_until(lambda: (s := teleop.latest()) is not None and s.presses[button] == count)
+        wait_for(
+            lambda: (s := teleop.latest()) is not None and s.presses[button] == count,
+            60,
+            what=f"{count} presses of button {button}",
+        )
 
     with opened(cfg(gripper_mode="fixed", gripper_closed=120.0), clock) as teleop:
         drive = Driver(teleop, clock)
@@ -410,7 +417,7 @@ def test_unplugged_mid_teleop_raises_and_a_replug_resumes_after_hold(sdk: object
                 return True
             return False
 
-        wait_until(raises)
+        wait_for(raises, 60, what="the read error to reach the teleop")
         with pytest.raises(
             DeviceError, match=r"SpaceMouse SpaceMouseCompact at /dev/hidraw0 was lost.*cable"
         ):
@@ -419,7 +426,7 @@ def test_unplugged_mid_teleop_raises_and_a_replug_resumes_after_hold(sdk: object
         with pytest.raises(DeviceError):
             drive.tick()
         hid.replug()
-        wait_until(lambda: hid.opened == 2)
+        wait_for(lambda: hid.opened == 2, 60, what="the device reopened")
         with pytest.raises(DeviceError):  # reconnected, but only the operator resumes teleop
             drive.tick()
         teleop.hold()
@@ -436,7 +443,11 @@ def test_without_reconnect_a_lost_device_stays_lost(sdk: object) -> None:
         drive = Driver(teleop, clock)
         drive.tick()
         hid.unplug()
-        wait_until(lambda: teleop._thread is not None and not teleop._thread.is_alive())
+        wait_for(
+            lambda: teleop._thread is not None and not teleop._thread.is_alive(),
+            60,
+            what="the reader thread to end",
+        )
         hid.replug()
         teleop.hold()
         with pytest.raises(DeviceError, match="was lost"):
@@ -454,15 +465,19 @@ def test_unplugging_it_emergency_stops_the_sim_arm_in_a_rig(sdk: object) -> None
             assert isinstance(state, ArmState)
             return state
 
-        wait_until(lambda: isinstance(rig.latest("teleop"), TeleopCommand), timeout_s=10.0)
+        wait_for(
+            lambda: isinstance(rig.latest("teleop"), TeleopCommand), 60, what="a teleop command on the rig"
+        )
         start = arm().tcp_position.copy()
         hid.move(y=1.0)  # push away: the arm moves along +x
-        wait_until(lambda: arm().tcp_position[0] > start[0] + 0.01, timeout_s=5.0)
+        wait_for(lambda: arm().tcp_position[0] > start[0] + 0.01, 60, what="the arm 1 cm along x")
         hid.unplug()
-        wait_until(lambda: rig.stopped, timeout_s=2.0)
+        wait_for(lambda: rig.stopped, 60, what="the rig stopped")
         assert "SpaceMouse SpaceMouseCompact at /dev/hidraw0 was lost" in rig.errors["teleop"]
         assert "the arm was stopped" in rig.errors["teleop"]
-        wait_until(lambda: arm().state == 4, timeout_s=2.0)  # the sim arm reports itself halted
+        wait_for(
+            lambda: arm().state == 4, 60, what="the arm halted (state 4)"
+        )  # the sim arm reports itself halted
 
 
 # ---- discovery and configuration --------------------------------------------------------------------------

@@ -14,7 +14,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -71,11 +70,13 @@ def decode(jpeg: bytes) -> np.ndarray:
 def wait(session: Curation, job: str, timeout_s: float = 240.0) -> list[dict[str, Any]]:
     """Every state the job was seen in, polled like a progress bar would, up to its end."""
     seen = [session.conversion(job)]
-    deadline = time.monotonic() + timeout_s
-    while seen[-1]["state"] not in FINISHED:
-        assert time.monotonic() < deadline, seen[-1]
-        time.sleep(0.05)
+
+    def finished() -> bool:
         seen.append(session.conversion(job))
+        return seen[-1]["state"] in FINISHED
+
+    if seen[0]["state"] not in FINISHED:
+        wait_for(finished, timeout_s, what=f"conversion {job} to finish")
     return seen
 
 
@@ -240,7 +241,9 @@ def test_a_second_conversion_into_the_same_dataset_is_refused(
     # consistent: the index and lerobot's episodes agree (list_episodes checks), the video decodes
     assert len(read_index(root)) == len(curation.list_episodes(root)) >= 2
     assert session.thumbnail("datasets", "chip", 1, width=32)[:2] == b"\xff\xd8"
-    assert sorted(p.name for p in root.parent.iterdir()) == [".chip.lock", "chip"]  # no staging left
+    # no staging or old copy of this dataset left (the module's other datasets lie beside it)
+    assert not [p.name for p in root.parent.iterdir() if p.name.startswith((".chip.staging-", ".chip.old-"))]
+    assert (root.parent / ".chip.lock").is_file()
 
     # another process holds the lock: refused at once, before any process starts
     with curation.dataset_lock(root), pytest.raises(DatasetLockedError, match="another process"):
@@ -411,6 +414,8 @@ def test_the_worker_is_restarted_after_it_dies(session: Curation, converted: dic
 def test_the_app_side_stays_free_of_torch(
     data: DataRoot, converted: dict[str, Any], names: list[str]
 ) -> None:
+    # it annotates a copy: the module's other tests (in any order) read `chip` as converted
+    shutil.copytree(data.resolve("datasets", "chip"), data.resolve("datasets", "chip-imports"))
     code = f"""
 import sys
 from web.curate import Curation
@@ -424,7 +429,7 @@ session.frame("recordings", "sim", 0, t_s=0.5)
 session.stats("recordings", "sim")
 session.episodes("datasets", "chip", include_deleted=True)
 session.stats("datasets", "chip")
-session.annotate("datasets", "chip", 0, tags_add=["seen"])
+session.annotate("datasets", "chip-imports", 0, tags_add=["seen"])
 heavy = sorted({{"torch", "lerobot", "torchvision", "torchcodec"}} & set(sys.modules))
 session.close()
 sys.exit(f"imported {{heavy}}" if heavy else 0)

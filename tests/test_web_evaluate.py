@@ -124,7 +124,7 @@ def test_a_trial_records_to_its_time_limit_and_scores_when_kept(
         sent = _commands(session)
         trial = evaluation.start_trial("a")
         assert trial.seed == EVAL_SEED and session.status().state == "recording"
-        wait_for(lambda: session.status().state == "review", 10, tick=session)
+        wait_for(lambda: session.status().state == "review", 60, tick=session)
         status = session.status()
         review = status.review
         assert review is not None and status.trial is not None
@@ -162,7 +162,7 @@ def test_a_trial_records_to_its_time_limit_and_scores_when_kept(
         assert "[eval] stopped by the operator" in review.notes
         session.discard("a")  # a discarded trial is redone on its scene
         assert evaluation.start_trial("a").seed == EVAL_SEED + 1
-        wait_for(lambda: session.status().state == "review", 10, tick=session)
+        wait_for(lambda: session.status().state == "review", 60, tick=session)
         session.keep("a")
         with pytest.raises(NotAllowed, match="all 2 trials of fake/step_000001 \\(still\\)"):
             evaluation.start_trial("a")
@@ -177,13 +177,19 @@ def test_pause_holds_the_arm_and_take_over_hands_it_to_the_target_input(
         evaluation.configure("a", seconds=60)
         sent = _commands(session)
         evaluation.start_trial("a")
-        wait_for(lambda: sum(c.source == "policy" for c in sent) > 10, 10, tick=session)
+        wait_for(lambda: sum(c.source == "policy" for c in sent) > 10, 60, tick=session)
         moving = _joints(session)
-        time.sleep(0.3)
-        assert abs(_joints(session)[0] - moving[0]) > 0.005  # the policy turns the base
+        wait_for(lambda: abs(_joints(session)[0] - moving[0]) > 0.005, 60, what="the policy turning the base")
 
         evaluation.pause("a")
-        time.sleep(0.3)  # the arm reaches the last target it was sent
+
+        def holding() -> bool:  # the pilot sends its last target again, and the arm has reached it
+            last = sent[-1]
+            return last.meta.get("hold") == "paused" and bool(
+                np.allclose(_joints(session), last.joints, atol=5e-4)
+            )
+
+        wait_for(holding, 60, what="the arm at the target it holds while paused")
         count, held, clock = len(sent), _joints(session), session.status().trial
         time.sleep(1.0)
         session.tick()
@@ -196,7 +202,7 @@ def test_pause_holds_the_arm_and_take_over_hands_it_to_the_target_input(
         assert clock is not None and status.trial.driving_s == pytest.approx(clock.driving_s, abs=0.05)
 
         evaluation.resume("a")
-        wait_for(lambda: sent[-1].source == "policy" and "hold" not in sent[-1].meta, 10, tick=session)
+        wait_for(lambda: sent[-1].source == "policy" and "hold" not in sent[-1].meta, 60, tick=session)
 
         evaluation.take_over("a")
         assert session.rig.driver is None
@@ -212,7 +218,7 @@ def test_pause_holds_the_arm_and_take_over_hands_it_to_the_target_input(
             s = session.rig.latest("arm")
             return isinstance(s, ArmState) and float(np.linalg.norm(s.tcp_position - goal)) < 0.005
 
-        wait_for(arrived, 10, tick=session)
+        wait_for(arrived, 60, tick=session)
         assert sent[start:] and all(c.source == "web" for c in sent[start:])
         status = session.status()
         assert status.state == "recording" and status.trial is not None and status.trial.taken_over
@@ -251,10 +257,10 @@ def test_a_policy_server_that_dies_mid_trial_stops_the_trial_and_the_arm(
         _load(evaluation, server)
         evaluation.configure("a", seconds=60)
         evaluation.start_trial("a")
-        wait_for(lambda: (t := session.status().trial) is not None and t.figures.startswith("1 chunks"), 10)
+        wait_for(lambda: (t := session.status().trial) is not None and t.figures.startswith("1 chunks"), 60)
     finally:
         server.stop()
-    wait_for(lambda: session.status().state == "review", 10, tick=session)
+    wait_for(lambda: session.status().state == "review", 60, tick=session)
     status = session.status()
     review, trial = status.review, status.trial
     assert review is not None and trial is not None

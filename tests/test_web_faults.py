@@ -60,10 +60,10 @@ def session(tmp_path: Path) -> Iterator[RecordSession]:
         yield s
 
 
-def _record_and_keep(session: RecordSession, client: str, seconds: float = 1.0) -> Path:
+def _record_and_keep(session: RecordSession, client: str) -> Path:
     """Once a device is back: a new episode records, completes and is kept."""
     session.start(client)
-    time.sleep(seconds)
+    wait_for(lambda: session.status().counts.get("front", 0) >= 10, 60, what="10 front frames")
     session.tick()
     assert session.status().state == "recording"
     session.stop(client)
@@ -356,7 +356,11 @@ def test_a_device_lost_mid_episode_keeps_it_says_which_and_records_again_once_ba
     assert isinstance(arm, SimArm)
     session.claim("a")
     session.start("a")
-    time.sleep(0.5)
+    wait_for(
+        lambda: session.status().counts.get(unplug.stream, 0) >= unplug.frames,
+        60,
+        what=f"{unplug.frames} {unplug.stream} messages before the cut",
+    )
     repair = unplug.cut(session, monkeypatch)
     wait_for(lambda: session.status().state == "review", tick=session)
     status = session.status()
@@ -452,7 +456,13 @@ def test_several_tabs_pressing_buttons_at_once_make_one_recording_and_one_state(
     threads += [threading.Thread(target=app_tick), threading.Thread(target=check)]
     for t in threads:
         t.start()
-    time.sleep(4.0)
+    # until the tabs have finished a few episodes between them (at least 4 s of their random clicking)
+    started = time.monotonic()
+    wait_for(
+        lambda: (len(kept) + len(discarded) >= 3 and time.monotonic() - started >= 4.0) or problems,
+        300,
+        what="three episodes kept or discarded by the tabs",
+    )
     done.set()
     for t in threads:
         t.join(timeout=10)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
@@ -24,22 +23,12 @@ from collect.teleop import TargetTeleop
 from dataset.episode import read_episode
 from dataset.virtual_force import Estimator
 from tests.fakes.v4l2 import FakeV4L2
+from tests.waiting import wait_for
 from web.live import ForceTracker
 from web.paths import DataRoot, PathError
 from web.record import NotAllowed, RecordSession, ReferenceStatus, Setup, app_rig
 
 SETTINGS = RecorderSettings(min_free_bytes=1 << 20, planned_margin=0, reserve_bytes=1 << 20)
-
-
-def _wait(predicate: object, timeout_s: float = 10.0, *, tick: RecordSession | None = None) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if tick is not None:
-            tick.tick()
-        if predicate():  # type: ignore[operator]
-            return
-        time.sleep(0.02)
-    raise AssertionError("condition not reached in time")
 
 
 @pytest.fixture
@@ -55,7 +44,7 @@ def test_record_review_keep(session: RecordSession) -> None:
     session.start("tab-a")
     assert session.status().state == "recording"
     # frames recorded, not time passed: a loaded host renders the sim's cameras below 30 Hz
-    _wait(lambda: session.status().counts.get("front", 0) > 32, 60)
+    wait_for(lambda: session.status().counts.get("front", 0) > 32, 60, what="33 front frames")
     status = session.status()
     assert status.episode is not None
     session.stop("tab-a")
@@ -77,7 +66,7 @@ def test_record_review_keep(session: RecordSession) -> None:
 def test_discard_moves_the_episode_to_the_trash(session: RecordSession) -> None:
     session.claim("a")
     session.start("a")
-    time.sleep(0.3)
+    wait_for(lambda: session.status().counts.get("front", 0) > 0, 60, what="a recorded front frame")
     session.stop("a")
     path = session.discard("a")
     assert not path.exists() and (path.parent / ".trash" / path.name).is_file()
@@ -130,7 +119,7 @@ def test_countdown_then_recording(session: RecordSession) -> None:
     session.start("a")
     status = session.status()
     assert status.state == "countdown" and 0 < status.countdown_left_s <= 0.3
-    _wait(lambda: session.status().state == "recording", 3, tick=session)
+    wait_for(lambda: session.status().state == "recording", 60, tick=session, what="the recording")
     session.stop("a")
     with pytest.raises(NotAllowed):  # the review is pending: configuring waits for keep/discard
         session.configure("a", countdown_s=0)
@@ -162,7 +151,7 @@ def test_the_target_drives_the_sim_arm(session: RecordSession) -> None:
         s = session.rig.latest("arm")
         return isinstance(s, ArmState) and float(np.linalg.norm(s.tcp_position - goal)) < 0.005
 
-    _wait(arrived, 5)
+    wait_for(arrived, 60, what="the arm at its goal (within 5 mm)")
 
 
 def test_a_second_app_on_the_same_recording_set_is_refused(session: RecordSession, tmp_path: Path) -> None:
@@ -175,7 +164,7 @@ def test_autopilot_records_a_successful_demo(session: RecordSession) -> None:
     session.configure("a", autopilot=True)
     session.start("a")
     # no Stop needed: an Autopilot demo ends by itself a second after the sim's verdict
-    _wait(lambda: session.status().state == "review", 60, tick=session)
+    wait_for(lambda: session.status().state == "review", 60, tick=session, what="the review")
     review = session.status().review
     assert review is not None and review.sim_success is True and review.success is True
     assert session.last_result is not None
@@ -214,7 +203,7 @@ def test_capturing_the_tactile_reference_obeys_control_and_state(session: Record
     assert current is not None and current.captured_ns == taken.captured_ns
 
     session.start("a")  # every episode from now on carries it
-    time.sleep(0.5)
+    wait_for(lambda: session.status().counts.get("tactile", 0) > 0, 60, what="a recorded tactile frame")
     session.stop("a")
     episode = read_episode(session.keep("a"))
     assert episode.tactile_reference is not None
@@ -295,9 +284,9 @@ def test_a_gelsight_unplugged_mid_episode_stops_it_and_says_which(
         wait_until_live(session.rig)
         session.claim("a")
         session.start("a")
-        time.sleep(0.5)
+        wait_for(lambda: session.status().counts.get("tactile", 0) >= 5, 60, what="5 recorded tactile frames")
         v4l2.unplug(camera)
-        _wait(lambda: session.status().state == "review", 10, tick=session)
+        wait_for(lambda: session.status().state == "review", 60, tick=session, what="the review")
         review = session.status().review
         assert review is not None and review.stop_reason == "device_error"
         assert "no data from tactile" in review.notes and name in review.notes

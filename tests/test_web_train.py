@@ -10,8 +10,7 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +18,7 @@ import pytest
 
 import web.train
 from collect.files import write_json_atomic
+from tests.waiting import wait_for
 from web.paths import DataRoot, PathError
 from web.train import JobError, TrainJobs
 
@@ -33,15 +33,6 @@ def data(tmp_path: Path) -> Iterator[DataRoot]:
         if web.train._process_start(record["pid"]) == record["pid_start"]:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(record["pid"], signal.SIGKILL)
-
-
-def wait_for(what: str, condition: Callable[[], Any], timeout: float = 240.0) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if value := condition():
-            return value
-        time.sleep(0.2)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def test_preset_names_are_the_trainers() -> None:
@@ -73,7 +64,7 @@ def test_jobs_run_report_progress_cancel_and_survive_an_app_restart(
     with pytest.raises(JobError, match="already exists"):
         jobs.launch("s1", "sim", "tiny", 1, 10)
 
-    done = wait_for("s1 to finish", lambda: (p := jobs.progress("s1")).status != "running" and p)
+    done = wait_for(lambda: (p := jobs.progress("s1")).status != "running" and p, 240, what="s1 to finish")
     assert (done.status, done.exit_code, done.step, done.steps) == ("finished", 0, 4, 4), jobs.log_tail("s1")
     assert done.eta_s is None and done.losses.keys() == {"loss", "loss/video"}
     curves = jobs.curves("s1")
@@ -90,7 +81,7 @@ def test_jobs_run_report_progress_cancel_and_survive_an_app_restart(
     # stage 2 from it, long enough to be cancelled; only the interrupted checkpoint is saved
     s2 = jobs.launch("s2", "sim", "tiny", 2, 100_000, init="s1", extra_args=["--checkpoint-every", "100000"])
     assert s2.init == str(checkpoint.path) and s2.argv[-4:-2] == ("--init", str(checkpoint.path))
-    running = wait_for("two logged steps", lambda: (p := jobs.progress("s2")).step >= 2 and p)
+    running = wait_for(lambda: (p := jobs.progress("s2")).step >= 2 and p, 240, what="two logged steps")
     assert running.status == "running" and running.eta_s is not None and running.eta_s > 0
     assert running.samples_per_s is not None and running.samples_per_s > 0
     assert {"loss", "loss/action", "loss/state", "loss/force"} <= jobs.curves("s2").keys()
@@ -98,7 +89,9 @@ def test_jobs_run_report_progress_cancel_and_survive_an_app_restart(
     restarted = TrainJobs(data)  # the app restarted: the same jobs, in the same states, from the disk
     assert {job.name: job.status for job in restarted.jobs()} == {"s1": "finished", "s2": "running"}
     assert restarted.cancel("s2").status == "cancelling"
-    stopped = wait_for("s2 to stop", lambda: (p := restarted.progress("s2")).status != "cancelling" and p)
+    stopped = wait_for(
+        lambda: (p := restarted.progress("s2")).status != "cancelling" and p, 240, what="s2 to stop"
+    )
     assert (stopped.status, stopped.exit_code) == ("cancelled", 130), restarted.log_tail("s2")
     [saved] = restarted.checkpoints("s2")
     assert saved.latest and saved.step >= 2
@@ -207,17 +200,17 @@ def test_cancel_escalates_to_sigterm_then_sigkill(
     code = STUBBORN.format(ignore="\n".join(f"signal.signal(signal.{s}, signal.SIG_IGN)" for s in ignored))
     jobs = TrainJobs(data, trainer=(sys.executable, "-c", code), term_after_s=0.5, kill_after_s=0.5)
     jobs.launch("stubborn", "sim", "tiny", 1, 10)
-    wait_for("the stand-in to start", lambda: "started" in jobs.log_tail("stubborn"), timeout=20)
+    wait_for(lambda: "started" in jobs.log_tail("stubborn"), 120, what="the stand-in to start")
     jobs.cancel("stubborn")
     # no polling from here on: the watch timer escalates and records the end by itself
     job = wait_for(
-        "the end",
         lambda: (
             (j := json.loads((data.resolve("runs", "stubborn") / "job.json").read_text()))["status"]
             == "cancelled"
             and j
         ),
-        timeout=20,
+        120,
+        what="the cancelled job's record",
     )
     assert job["signals"] == signals and job["exit_code"] == exit_code
     assert jobs.job("stubborn").status == "cancelled"

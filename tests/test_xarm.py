@@ -204,7 +204,7 @@ def test_joint_limits_and_the_workspace_hold_over_a_stream_of_commands(box: Fake
             time.sleep(0.01)
             return bool(tcp_pose(box.joints[:6])[2, 3] < floor + 0.002)
 
-        wait_for(push_down, timeout_s=20.0)
+        wait_for(push_down, timeout_s=60.0)
         for _ in range(20):  # and keep pushing
             push_down()
         for q in [c.values for c in box.motion_commands()]:
@@ -592,7 +592,7 @@ def test_a_rig_with_the_free_drive_input_binds_it_to_the_arm(box: FakeController
         teleop = rig.devices["teleop"]
         assert isinstance(teleop, FreeDriveTeleop)
         teleop.set_gripper(300.0)
-        wait_for(lambda: rig.latest("teleop") is not None and box.gripper_target == 300.0, timeout_s=30.0)
+        wait_for(lambda: rig.latest("teleop") is not None and box.gripper_target == 300.0, timeout_s=60.0)
         command = rig.latest("teleop")
         assert command is not None and command.sent_joints is not None  # type: ignore[union-attr]
         assert box.motion_commands() == []
@@ -671,7 +671,7 @@ def test_the_apps_target_input_drives_the_real_arm_within_the_same_limits(
         assert isinstance(start, ArmState)
         goal = start.tcp_position + np.array([0.0, 0.3, 0.0])
         teleop.set_target(goal, start.tcp_rotation)
-        wait_for(lambda: len(box.motion_commands()) > 25, timeout_s=10.0)
+        wait_for(lambda: len(box.motion_commands()) > 25, timeout_s=60.0)
     sent = [c.values for c in box.motion_commands()]
     tcp = np.array([tcp_pose(q)[:3, 3] for q in sent])
     assert np.max(np.linalg.norm(np.diff(tcp, axis=0), axis=1)) <= arm_config.max_step_m + 1e-6
@@ -705,7 +705,7 @@ def test_an_arm_fault_while_recording_ends_the_episode_kept_and_marked(
             s.tick()
             return s.status().state == "review"
 
-        wait_for(reviewed, timeout_s=10.0)
+        wait_for(reviewed, timeout_s=60.0)
         review = s.status().review
         assert review is not None and review.stop_reason == "device_error"
         assert "the rig stopped the arm" in review.notes and "collision" in review.notes.lower()

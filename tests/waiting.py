@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import Protocol
+from typing import Any, Protocol
 
 
 class Ticks(Protocol):
@@ -13,19 +13,19 @@ class Ticks(Protocol):
 
 def wait_for(
     predicate: Callable[[], object],
-    timeout_s: float = 10.0,
+    timeout_s: float = 60.0,
     *,
     tick: Ticks | None = None,
     what: str = "the condition",
-) -> None:
-    """Poll `predicate` until it is true (ticking `tick`, a RecordSession, between polls, as the app's loop
-    does); fail the test after `timeout_s`, naming `what` it waited for (a timeout is a failure message, not a
-    pacing device: make it generous)."""
+) -> Any:
+    """Poll `predicate` until it returns a true value, and return that value (ticking `tick`, a RecordSession,
+    between polls, as the app's loop does); fail the test after `timeout_s`, naming `what` it waited for (a
+    timeout is a failure message, not a pacing device: make it generous)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if tick is not None:
             tick.tick()
-        if predicate():
-            return
+        if value := predicate():
+            return value
         time.sleep(0.02)
     raise AssertionError(f"{what}: not reached in {timeout_s:g} s")
