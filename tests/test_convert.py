@@ -6,6 +6,7 @@ import contextlib
 import hashlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -131,8 +132,10 @@ def test_success_and_done_on_the_last_frame(converted: Path) -> None:
 
 
 def test_converting_again_does_not_duplicate_and_sessions_append(
-    recordings: dict[str, list[Path]], converted: Path
+    recordings: dict[str, list[Path]], converted: Path, tmp_path: Path
 ) -> None:
+    # on a copy: the module's dataset stays the two episodes its other tests (in any order) read
+    converted = Path(shutil.copytree(converted, tmp_path / converted.name))
     before = load(converted).num_episodes
     report = convert(recordings["main"], converted, FAST)
     assert [e.status for e in report.episodes] == ["skipped", "skipped"]
