@@ -185,8 +185,10 @@ def test_pause_holds_the_arm_and_take_over_hands_it_to_the_target_input(
 
         def holding() -> bool:  # the pilot sends its last target again, and the arm has reached it
             last = sent[-1]
-            return last.meta.get("hold") == "paused" and bool(
-                np.allclose(_joints(session), last.joints, atol=5e-4)
+            return (
+                last.meta.get("hold") == "paused"
+                and last.joints is not None
+                and bool(np.allclose(_joints(session), last.joints, atol=5e-4))
             )
 
         wait_for(holding, 60, what="the arm at the target it holds while paused")
