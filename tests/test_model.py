@@ -164,6 +164,23 @@ def test_stage2_leaves_the_backbone_untouched() -> None:
     assert not any(p.requires_grad for p in model.expert.parameters())
 
 
+def test_stage2_trains_the_backbone_too_at_its_scaled_lr_when_asked() -> None:
+    config = dataclasses.replace(TINY, optim=dataclasses.replace(TINY.optim, backbone_lr_scale=0.1))
+    model = build(config).train()
+    model.freeze_for(2)
+    groups = model.parameter_groups(2)
+    assert [g["lr"] for g in groups] == [pytest.approx(config.optim.lr), pytest.approx(config.optim.lr * 0.1)]
+    assert {id(p) for p in groups[1]["params"]} == {id(p) for p in model.backbone.parameters()}
+    before = {k: p.detach().clone() for k, p in model.backbone.named_parameters()}
+    optimizer = torch.optim.AdamW(groups)
+    model.stage2_loss(make_batch(config))["loss"].backward()
+    optimizer.step()
+    changed = [k for k, p in model.backbone.named_parameters() if not torch.equal(p, before[k])]
+    assert "proj_in.weight" in changed  # the action loss reaches what the backbone makes of the latents
+    # a model in eval mode (inference, the policy) never builds a graph through it
+    assert all(not h.requires_grad for h in model.eval().backbone_features(make_batch(config)))
+
+
 def _view1_output(model: VTAM, latents: Tensor, batch: dict[str, Tensor]) -> Tensor:
     timestep = (~batch["cond_mask"]).float() * 500.0
     with torch.no_grad():

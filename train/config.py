@@ -56,7 +56,7 @@ class ModelConfig:
     # The expert adds a fixed sin-cos position (view, latent frame, row, column) to every backbone token it
     # cross-attends to. GE-Act's expert has none: its backbone's RoPE rotates queries and keys only, so a token's
     # hidden state says what is there but hardly where, which a large pretrained backbone can afford and a small
-    # one trained for minutes cannot (the cpu preset's policy barely told chip positions apart without it).
+    # one trained for minutes cannot (the cpu preset's measured figures are in its docstring, `_cpu`).
     expert_token_positions: bool = False
     # "ltx": LTX-Video's VAE from --vae-path (32x spatial, 8x temporal); "tiny": randomly initialised, for
     # tests (8x, 4x); "learned": a small VAE trained on the dataset's own frames first (train/autoencoder.py;
@@ -143,10 +143,18 @@ class OptimConfig:
     # Exponential moving average of the trained weights, what checkpoints serve as the policy and as stage II's
     # backbone; 0 = none. The paper gives no EMA for VTAM (its pi0.5 baseline uses 0.999); GE-Act has none.
     ema_decay: float = 0.0
+    # Stage II: the backbone trains too, at lr x this (0: frozen, as the paper and GE-Act). The action loss then
+    # shapes what the backbone makes of the images, where a backbone trained for minutes on future frames gives
+    # the expert too little of where things are.
+    backbone_lr_scale: float = 0.0
 
     def __post_init__(self) -> None:
         if self.lr <= 0 or self.batch_size < 1 or self.warmup_steps < 0 or self.grad_clip <= 0:
             raise ConfigError("optim: lr and grad_clip must be > 0, batch_size >= 1, warmup_steps >= 0")
+        if self.backbone_lr_scale < 0:
+            raise ConfigError(
+                f"optim.backbone_lr_scale = {self.backbone_lr_scale}: use 0 (frozen) or a scale > 0"
+            )
         if not 0.0 <= self.ema_decay < 1.0:
             raise ConfigError(f"optim.ema_decay = {self.ema_decay}: use 0 (no EMA) or a decay in (0, 1)")
 
@@ -321,8 +329,10 @@ def _cpu() -> TrainConfig:
     * one torch thread (`threads`), since the 2 cores are shared with the simulator, the app or another run;
     * EMA 0.995 of the weights (the paper names none): it smooths the last few hundred of a short run's steps;
     * the expert knows where each backbone token is (`model.expert_token_positions`; GE-Act's does not): with
-      a backbone trained for minutes, the policy's first chunk from the home pose barely depended on where the
-      chip lay (bench/closed_loop.py's first runs: the base joint's target shrunk ~3x toward the demos' mean);
+      a backbone trained for minutes, the policy's first chunk from the home pose hardly depended on where the
+      chip lay; `bench/policy_offline.py` on the closed-loop bench's 100 demos, stage II at ~3700 steps, with /
+      without: first-chunk error 0.100 / 0.114 rad (holding still: 0.131), its base joint's correlation with
+      the demos' 0.65 / 0.47;
     * its VAE trains 2000 steps first (`autoencoder`; 0.25 / 0.6 s a step on 1- / 5-frame clips), once per dataset;
     * colour jitter stays off (the sim's lighting and colours never change, and each jittered copy would
       add a full encode of the camera views to the cache build); no random shift (a cell is 16 px at 64x64).

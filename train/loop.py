@@ -307,10 +307,11 @@ def train(config: TrainConfig, *, log: Any = print) -> Path:
             f"{len(missing)} missing, {len(unexpected)} unexpected keys"
         )
     model.freeze_for(config.stage)
-    params = [p for p in model.trainable_parameters(config.stage) if p.requires_grad]
+    groups = model.parameter_groups(config.stage)
+    params = [p for group in groups for p in group["params"]]
     ema = _start_ema(model, config, run if config.resume else None)
     optimizer = torch.optim.AdamW(
-        params, lr=config.optim.lr, betas=config.optim.betas, weight_decay=config.optim.weight_decay
+        groups, lr=config.optim.lr, betas=config.optim.betas, weight_decay=config.optim.weight_decay
     )
     # accelerate scales a DeepSpeed warm-up by the process count; this LambdaLR counts optimizer steps itself
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_lambda(config.optim.warmup_steps))

@@ -23,6 +23,7 @@ from __future__ import annotations
 import itertools
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import torch
 from safetensors.torch import load_file
@@ -128,7 +129,8 @@ class VTAM(nn.Module):
     # -- stage II -------------------------------------------------------------------------------------
 
     def backbone_features(self, batch: dict[str, Tensor]) -> list[Tensor]:
-        """Per-layer backbone hidden states for the expert, without gradients (the backbone is frozen).
+        """Per-layer backbone hidden states for the expert; without gradients unless stage II trains the backbone
+        too (`optim.backbone_lr_scale` > 0) and this is a training step.
 
         Future latent frames are pure noise (sigma = 1, timestep 1000), memory frames clean (timestep 0),
         as in GE-Act's action training and at inference. Returns `layers` tensors (B, V*T*h*w, hidden).
@@ -137,7 +139,8 @@ class VTAM(nn.Module):
         cond = batch["cond_mask"].to(x0.dtype)
         latents = torch.where(cond[:, None, None, :, None, None] > 0, x0, torch.randn_like(x0))
         timestep = (1 - cond) * TIMESTEP_SCALE
-        with torch.no_grad():
+        grad = self.training and self.config.optim.backbone_lr_scale > 0 and torch.is_grad_enabled()
+        with torch.set_grad_enabled(grad):
             _, hidden = self.backbone(
                 latents, timestep, batch["caption"], batch["caption_mask"], return_hidden_states=True
             )
@@ -221,10 +224,26 @@ class VTAM(nn.Module):
     # -- what trains ----------------------------------------------------------------------------------
 
     def trainable_parameters(self, stage: int) -> list[nn.Parameter]:
-        """Stage 1: the backbone's parameters; stage 2: the expert's only (the backbone is frozen)."""
+        """Stage 1: the backbone's parameters; stage 2: the expert's (and the backbone's, after them, when
+        `optim.backbone_lr_scale` > 0; else the backbone is frozen)."""
         if stage not in (1, 2):
             raise ValueError(f"stage must be 1 or 2, got {stage}")
-        return list((self.backbone if stage == 1 else self.expert).parameters())
+        if stage == 1:
+            return list(self.backbone.parameters())
+        both = self.config.optim.backbone_lr_scale > 0
+        return [*self.expert.parameters(), *(self.backbone.parameters() if both else ())]
+
+    def parameter_groups(self, stage: int) -> list[dict[str, Any]]:
+        """The optimiser's groups for `stage`: every trainable parameter at `optim.lr`, except stage II's
+        backbone (when it trains) at `optim.backbone_lr_scale` times it (the scheduler scales both alike)."""
+        trainable = [p for p in self.trainable_parameters(stage) if p.requires_grad]
+        backbone = {id(p) for p in self.backbone.parameters()} if stage == 2 else set()
+        lr = self.config.optim.lr
+        groups = [{"params": [p for p in trainable if id(p) not in backbone], "lr": lr}]
+        if any(id(p) in backbone for p in trainable):
+            scaled = lr * self.config.optim.backbone_lr_scale
+            groups.append({"params": [p for p in trainable if id(p) in backbone], "lr": scaled})
+        return groups
 
     def freeze_for(self, stage: int) -> None:
         """Set requires_grad so that only `trainable_parameters(stage)` receive gradients."""
