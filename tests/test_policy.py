@@ -229,3 +229,39 @@ def test_vtam_eval_sends_the_token_from_its_option_or_the_environment(tmp_path: 
         assert wrong.returncode == 2 and "the access token given was refused" in wrong.stderr
         ran = vtam(*eval_args, "--out", str(tmp_path / "c"), env={"VTAM_POLICY_TOKEN": "s3cret"})
         assert "evaluating counting/step_000001: 1 trials of t" in ran.stdout, ran.stderr
+
+
+def test_the_offline_bench_compares_chunks_with_the_demos_own_actions(
+    checkpoints: tuple[Path, Path], tiny_dataset: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """bench.policy_offline on the tiny policy: one line per frame asked for, whose 'hold' figure is the
+    demos' own motion over a chunk read back through lerobot (the policy's figures are untrained noise)."""
+    import re
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from bench.policy_offline import Args, main
+
+    main(Args(checkpoint=checkpoints[1], dataset=tiny_dataset, episodes=2, at=[0, 5]))
+    lines = capsys.readouterr().out.splitlines()
+    frames = {
+        int(m[1]): m
+        for line in lines
+        if (
+            m := re.match(
+                r"frame +(\d+): .*own images ([\d.]+), another episode's ([\d.]+), hold ([\d.]+)", line
+            )
+        )
+    }
+    assert sorted(frames) == [0, 5]
+    ds = LeRobotDataset("local/ds", root=tiny_dataset)
+    horizon = LocalPolicy(checkpoints[1]).spec.horizon
+    holds = []
+    for e in range(ds.num_episodes):
+        start, stop = ds.meta.episodes[e]["dataset_from_index"], ds.meta.episodes[e]["dataset_to_index"]
+        actions = np.stack(
+            [ds.hf_dataset[i]["action"].numpy() for i in range(start, min(stop, start + horizon))]
+        )
+        holds.append(np.abs(actions[:, :6] - actions[:1, :6]).mean())
+    assert float(frames[0][4]) == pytest.approx(float(np.median(holds)), abs=1e-3)
+    assert all(np.isfinite(float(frames[t][k])) for t in frames for k in (2, 3))

@@ -50,7 +50,7 @@ import logging
 import os
 import shutil
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Collection, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -566,9 +566,10 @@ def _numeric_columns(root: Path, columns: list[str]) -> dict[str, np.ndarray]:
 
 
 def episode_frames(
-    info: DatasetInfo, view: str, height: int, width: int
+    info: DatasetInfo, view: str, height: int, width: int, *, only: Collection[int] | None = None
 ) -> Iterator[tuple[dict[str, Any], torch.Tensor]]:
-    """(episode row, its frames (E, 3, height, width) uint8) for every episode of `view`, in episode order.
+    """(episode row, its frames (E, 3, height, width) uint8) for every episode of `view` (or those whose
+    episode_index is in `only`), in episode order.
 
     Each episode is decoded once, sequentially, in slices (bounded memory for the decoder)."""
     import pyarrow.parquet as pq
@@ -580,6 +581,8 @@ def episode_frames(
     video_path = str(json.loads((info.root / "meta" / "info.json").read_text())["video_path"])
     key = image_key(view)
     for ep in episodes:
+        if only is not None and ep["episode_index"] not in only:
+            continue
         start, stop = int(ep["dataset_from_index"]), int(ep["dataset_to_index"])
         path = info.root / video_path.format(
             video_key=key,
