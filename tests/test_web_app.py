@@ -19,6 +19,7 @@ from playwright.sync_api import expect
 
 from collect.recorder.episode import read_sidecar
 from collect.recorder.recorder import RecorderSettings
+from dataset.curation import delete
 from tests.browser import button, chromium, field, open_app, screenshot
 from tests.waiting import wait_for
 from web.app import App, AppOptions
@@ -96,22 +97,29 @@ def away(page: Any, done: Callable[[], bool], timeout_s: float) -> None:
     """Leave the app until `done()` holds on the server, then open it again in the same tab."""
     url = page.url
     page.goto("about:blank")
-    deadline = time.monotonic() + timeout_s
-    while not done() and time.monotonic() < deadline:
-        time.sleep(0.5)
-    assert done(), f"still not done after {timeout_s:g} s"
+    wait_for(done, timeout_s, what="the server's job to end while the page was away")
     page.goto(url)
     button(page, "Start").wait_for()
 
 
-def test_record_an_episode_with_the_buttons(app: App, page: Any) -> None:
+def test_record_an_episode_curate_convert_and_train_with_the_buttons(app: App, page: Any) -> None:
+    """The whole loop in one story (its steps need each other, and the module's tests run in any order): an
+    episode recorded with the buttons and kept, found in Curate, converted with a progress bar, then a tiny
+    training run."""
+    demos = app.data.root / "recordings" / "demos"
+    before = set(demos.glob("*.mcap"))  # another test of the module may have kept one first
     _text(page, "Ready to record").wait_for()
     page.locator("img[src^='blob:']").first.wait_for()
     screenshot(page, "record-idle")
     button(page, "Start").click()
     _text(page, REC).wait_for()
     page.locator("audio[autoplay]").first.wait_for(state="attached")  # the start cue
-    time.sleep(3.5)  # long enough for the tiny trainer's windows (memory frames + a 9-frame future)
+    # long enough for the tiny trainer's windows (memory frames + a 9-frame future): 3 s of every camera
+    wait_for(
+        lambda: min(app.session.status().counts.get(v, 0) for v in ("front", "wrist", "tactile")) >= 90,
+        120,
+        what="90 frames of every camera",
+    )
     screenshot(page, "record-recording")
     button(page, "Stop").click()
     _text(page, "Review the episode").wait_for()
@@ -120,17 +128,14 @@ def test_record_an_episode_with_the_buttons(app: App, page: Any) -> None:
     screenshot(page, "record-review")
     button(page, "Keep").click()
     _text(page, "Ready to record").wait_for()
-    episodes = sorted((app.data.root / "recordings" / "demos").glob("*.mcap"))
+    episodes = sorted(set(demos.glob("*.mcap")) - before)
     assert len(episodes) == 1
     sidecar = read_sidecar(episodes[0])
     assert sidecar is not None and sidecar["outcome"]["success"] is True
     assert sidecar["episode"]["operator"] == "ada"
 
-
-def test_curate_convert_and_train(app: App, page: Any) -> None:
-    """The episode just kept, found in Curate, converted with a progress bar, then a tiny training run."""
     page.get_by_role("tab", name="Curate").click()
-    _text(page, "1 episodes").wait_for()
+    _text(page, f"{len(before) + 1} episodes").wait_for()
     _text(page, "✓ success").wait_for()
     screenshot(page, "curate-recordings")
     button(page, "Convert").click()
@@ -147,7 +152,9 @@ def test_curate_convert_and_train(app: App, page: Any) -> None:
     assert job["state"] == "done", job
     stats = app.curation.stats("datasets", "demos")
     assert stats["episodes"] >= 1 and stats["duration_s"] > 2.0
-    choose(page, "recordings/demos", "datasets/demos")  # the dataset is a new source now
+    # the dataset is a new source now; the reloaded page shows the first source (another test of the module may
+    # have made a recording set that sorts before `demos`)
+    choose(page, field(page, "Source").input_value(), "datasets/demos")
     _text(page, f"{stats['episodes']} episodes").wait_for()  # the dataset's statistics, not the recordings'
     assert page.locator("input[value='datasets/demos']").first.is_visible()
     screenshot(page, "curate-dataset")
@@ -263,13 +270,15 @@ def test_typed_values_that_are_refused_leave_the_page_showing_what_is_in_force(
     me, setup = status.controller, status.setup
     assert me is not None and status.state == "idle"
     demos = app.data.resolve("recordings", setup.recordings)
-    if not any(demos.glob("*.mcap")):  # an episode for Convert to refuse (the first test's, when it ran)
+    stand_in_episode = None
+    if not any(demos.glob("*.mcap")):  # an episode for Convert to refuse (the story test's, when it ran)
         app.session.start(me)
-        wait_for(lambda: app.session.status().counts.get("front", 0) > 0, 60)
+        wait_for(lambda: app.session.status().counts.get("front", 0) > 0, 60, what="a front frame")
         app.session.stop(me)
-        app.session.keep(me)
+        stand_in_episode = app.session.keep(me)
+    stand_in = app.data.area("datasets") / "typed"
     if not app.data.names("datasets"):  # Train lists every folder there and checks the run name first
-        (app.data.area("datasets") / "typed").mkdir()
+        stand_in.mkdir()
     before, conversions, runs = _around(app.data.root), app.curation.conversions(), app.jobs.jobs()
     absolute = str(tmp_path / "abs")
 
@@ -310,6 +319,7 @@ def test_typed_values_that_are_refused_leave_the_page_showing_what_is_in_force(
         button(page, "Convert").click()
         _refused(page, f"dataset name {typed!r} is not allowed")
     assert app.curation.conversions() == conversions
+    dataset.fill("demos")  # the name the story test converts into (the page keeps what was typed, to correct)
 
     page.get_by_role("tab", name="Train").click()
     run = field(page, "Run name")
@@ -318,6 +328,7 @@ def test_typed_values_that_are_refused_leave_the_page_showing_what_is_in_force(
         button(page, "Start training").click()
         _refused(page, f"run name {typed!r} is not allowed", shot="train-run-name-refused")
     assert [j.name for j in app.jobs.jobs()] == [j.name for j in runs]
+    run.fill("")  # back to the default (a name from the time), for the story test's run
 
     assert app.session.status().setup == setup
     assert _around(app.data.root) == before
@@ -330,8 +341,14 @@ def test_typed_values_that_are_refused_leave_the_page_showing_what_is_in_force(
     page.keyboard.press("Control+A")
     recordings.press_sequentially("bench2")
     button(page, "Apply names").click()
-    wait_for(lambda: app.session.status().setup.recordings == "bench2", 60)
+    wait_for(lambda: app.session.status().setup.recordings == "bench2", 60, what="the recording set bench2")
     assert _around(app.data.root) - before == {app.data.area("recordings") / "bench2"}
     recordings.fill(setup.recordings)
     button(page, "Apply names").click()
-    wait_for(lambda: app.session.status().setup == setup, 60)
+    wait_for(lambda: app.session.status().setup == setup, 60, what="the recording set in force again")
+    # the stand-ins go: the story test's Train view lists the datasets it made, and its Convert would take
+    # this fraction-of-a-second episode too (and refuse it as too short)
+    if stand_in.is_dir():
+        stand_in.rmdir()
+    if stand_in_episode is not None:
+        delete(demos, stand_in_episode.name)  # to the trash, which Convert leaves alone
