@@ -175,7 +175,8 @@ def test_cached_latents_equal_those_encoded_per_sample(
         assert torch.allclose(dataset[index]["latents"], slow[index]["latents"], atol=2e-3)
 
 
-def test_dataloader_batches(root: Path, cache_dir: Path, vae: VideoVAE) -> None:
+def test_dataloader_batches(root: Path, cache_dir: Path, vae: VideoVAE, cache: LatentCache) -> None:
+    # reads the module's cache (`cache`, built first whatever the order, as its fixture asserts)
     loader, normalizer = build_dataloader(TINY, root, cache_dir, vae=vae)
     batch = next(iter(loader))
     b = TINY.optim.batch_size
