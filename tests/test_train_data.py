@@ -68,8 +68,15 @@ def cache_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def cache(info: DatasetInfo, cache_dir: Path, vae: VideoVAE) -> LatentCache:
-    built = LatentCache(TINY, info, cache_dir, vae).build()
+def latent_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The cache folder of `cache` alone: other tests build caches of the same key in `cache_dir` in any order,
+    so only here is `cache` sure to be the one that built it."""
+    return tmp_path_factory.mktemp("latents")
+
+
+@pytest.fixture(scope="module")
+def cache(info: DatasetInfo, latent_dir: Path, vae: VideoVAE) -> LatentCache:
+    built = LatentCache(TINY, info, latent_dir, vae).build()
     assert built.built
     return built
 
@@ -175,8 +182,7 @@ def test_cached_latents_equal_those_encoded_per_sample(
         assert torch.allclose(dataset[index]["latents"], slow[index]["latents"], atol=2e-3)
 
 
-def test_dataloader_batches(root: Path, cache_dir: Path, vae: VideoVAE, cache: LatentCache) -> None:
-    # reads the module's cache (`cache`, built first whatever the order, as its fixture asserts)
+def test_dataloader_batches(root: Path, cache_dir: Path, vae: VideoVAE) -> None:
     loader, normalizer = build_dataloader(TINY, root, cache_dir, vae=vae)
     batch = next(iter(loader))
     b = TINY.optim.batch_size
@@ -229,8 +235,9 @@ def test_normalisation_round_trips_and_its_stats_survive_json(dataset: TrainingD
 
 
 def test_latent_cache_is_reused_and_rebuilt_when_the_dataset_changes(
-    cache: LatentCache, info: DatasetInfo, cache_dir: Path, vae: VideoVAE, tmp_path: Path
+    cache: LatentCache, info: DatasetInfo, latent_dir: Path, vae: VideoVAE, tmp_path: Path
 ) -> None:
+    cache_dir = latent_dir
     again = LatentCache(TINY, info, cache_dir, vae).build()
     assert (
         not again.built and again.dir == cache.dir

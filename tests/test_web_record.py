@@ -203,7 +203,11 @@ def test_capturing_the_tactile_reference_obeys_control_and_state(session: Record
     assert current is not None and current.captured_ns == taken.captured_ns
 
     session.start("a")  # every episode from now on carries it
-    wait_for(lambda: session.status().counts.get("tactile", 0) > 0, 60, what="a recorded tactile frame")
+    wait_for(
+        lambda: min(session.status().counts.get(v, 0) for v in ("front", "wrist", "tactile")) > 0,
+        60,
+        what="a recorded frame of every camera",
+    )
     session.stop("a")
     episode = read_episode(session.keep("a"))
     assert episode.tactile_reference is not None
