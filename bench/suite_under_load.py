@@ -86,13 +86,14 @@ def main() -> None:
             output = done.stdout + done.stderr
             (args.out / f"run-{k + 1:02d}-seed-{seed}.log").write_text(output)
             ok = done.returncode == 0
-            rows.append((seed, ok, wall, _summary(output), _failed(output)))
+            summary, failed = _summary(output), _failed(output)
+            rows.append((seed, ok, wall, summary, failed))
             print(
                 f"run {k + 1}/{args.runs}: seed {seed} {'PASS' if ok else 'FAIL'} in {wall / 60:.1f} min "
-                f"({_summary(output)})",
+                f"({summary})",
                 flush=True,
             )
-            for name in _failed(output):
+            for name in failed:
                 print(f"    {name}", flush=True)
     finally:
         stop.set()
