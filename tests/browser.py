@@ -32,10 +32,10 @@ ARTIFACTS = Path(
 
 @contextlib.contextmanager
 def chromium(*, width: int = 1440, height: int = 900) -> Iterator[Any]:
-    """A fresh persistent browser context (Playwright's BrowserContext)."""
-    from playwright.sync_api import sync_playwright
-
-    with tempfile.TemporaryDirectory(prefix="vtam-chromium-") as profile, sync_playwright() as p:
+    """A fresh persistent browser context (Playwright's BrowserContext): a browser of its own, with its own
+    profile. One may be opened while another is open (they share the thread's one Playwright driver, since
+    Playwright's sync API cannot start a second one inside the first's event loop)."""
+    with tempfile.TemporaryDirectory(prefix="vtam-chromium-") as profile, _driver() as p:
         context = p.chromium.launch_persistent_context(
             profile,
             executable_path=CHROMIUM,
@@ -49,12 +49,44 @@ def chromium(*, width: int = 1440, height: int = 900) -> Iterator[Any]:
             context.close()
 
 
+_DRIVER: list[Any] = []  # the running Playwright driver, once for each open `chromium()`
+
+
+@contextlib.contextmanager
+def _driver() -> Iterator[Any]:
+    from playwright.sync_api import sync_playwright
+
+    if _DRIVER:
+        _DRIVER.append(_DRIVER[0])
+        try:
+            yield _DRIVER[0]
+        finally:
+            _DRIVER.pop()
+        return
+    with sync_playwright() as p:
+        _DRIVER.append(p)
+        try:
+            yield p
+        finally:
+            _DRIVER.clear()
+
+
 def open_app(context: Any, url: str, *, timeout_s: float = 90.0) -> Any:
-    """A page on the app, once its controls are drawn (software WebGL makes the first frame slow)."""
-    page = context.new_page()
-    page.set_default_timeout(timeout_s * 1e3)
+    """A page on the app, once its controls are drawn (software WebGL makes the first frame slow). It takes the
+    blank tab the browser opened with, so a browser's first app page is its only tab: Chromium runs no
+    animation frames and throttles the timers of a tab in the background, and a click there waits for them.
+    A test that needs a second page opens it in a second browser (`chromium()`), never a second tab."""
+    page = tab(context, timeout_s=timeout_s)
     page.goto(url)
     button(page, "Start").wait_for()
+    return page
+
+
+def tab(context: Any, *, timeout_s: float = 90.0) -> Any:
+    """The browser's blank tab (a new one if it has none) with its default timeout set."""
+    blank = [p for p in context.pages if p.url == "about:blank"]
+    page = blank[0] if blank else context.new_page()
+    page.set_default_timeout(timeout_s * 1e3)
     return page
 
 
@@ -72,10 +104,8 @@ def field(page: Any, label: str) -> Any:
 
 
 def screenshot(page: Any, name: str) -> Path:
-    """Save `page` as build/test-artifacts/<name>.png. The page is brought to the front first: Chromium paints
-    no frames in a background tab, and a screenshot of one waits (for its fonts) until it times out."""
+    """Save `page` as build/test-artifacts/<name>.png."""
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     path = ARTIFACTS / f"{name}.png"
-    page.bring_to_front()
     page.screenshot(path=str(path), timeout=120_000)
     return path

@@ -21,6 +21,7 @@ from collect.recorder.episode import read_sidecar
 from collect.recorder.recorder import RecorderSettings
 from dataset.curation import delete
 from tests.browser import button, chromium, field, open_app, screenshot
+from tests.conftest import FAILED
 from tests.waiting import wait_for
 from web.app import App, AppOptions
 from web.paths import AREAS
@@ -56,6 +57,15 @@ def idle_afterwards(request: pytest.FixtureRequest) -> Iterator[None]:
     if "app" not in request.fixturenames:
         return
     app: App = request.getfixturevalue("app")
+    _idle(app)
+    if request.node.stash.get(FAILED, False) and "page" in request.fixturenames:
+        # the module's page may be left mid-dialog or on another tab: the next test starts from a fresh load
+        page = request.getfixturevalue("page")
+        page.reload()
+        button(page, "Start").wait_for()
+
+
+def _idle(app: App) -> None:
     session = app.session
     status = session.status()
     if status.state == "idle":
@@ -174,22 +184,21 @@ def test_record_an_episode_curate_convert_and_train_with_the_buttons(app: App, p
     page.get_by_role("tab", name="Record").click()
 
 
-def test_a_second_tab_watches_and_a_reload_shows_the_recording(app: App, page: Any, browser: Any) -> None:
+def test_a_second_tab_watches_and_a_reload_shows_the_recording(app: App, page: Any) -> None:
     page.get_by_role("tab", name="Record").click()
-    watcher = open_app(browser, app.url)
-    _text(watcher, "Watching").wait_for()
-    assert button(watcher, "Start").is_disabled()
-    # Chromium runs no animation frames in a background tab, and a click on one waits for them
-    page.bring_to_front()
-    button(page, "Start").click()
-    _text(watcher, REC).wait_for()  # the watcher sees the recording the other tab started
-    page.reload()
-    _text(page, REC).wait_for()  # the reloaded tab finds the recording still running ...
-    status = app.session.status()
-    assert status.state == "recording" and status.counts["front"] > 0  # ... which never stopped
-    screenshot(watcher, "record-watcher")
-    watcher.close()  # two pages rendering WebGL in software starve each other on this machine
-    page.bring_to_front()
+    # the second tab is a second browser: a background tab of the same one gets no animation frames
+    with chromium() as other:
+        watcher = open_app(other, app.url)
+        _text(watcher, "Watching").wait_for()
+        assert button(watcher, "Start").is_disabled()
+        button(page, "Start").click()
+        _text(watcher, REC).wait_for()  # the watcher sees the recording the other tab started
+        page.reload()
+        _text(page, REC).wait_for()  # the reloaded tab finds the recording still running ...
+        status = app.session.status()
+        assert status.state == "recording" and status.counts["front"] > 0  # ... which never stopped
+        screenshot(watcher, "record-watcher")
+    # (closed now: two pages rendering WebGL in software starve each other on this machine)
     # the reloaded tab is a new client: it holds control only if the old connection had closed when it came
     # up, otherwise it watches until the operator takes control
     take = button(page, "Take control")

@@ -27,7 +27,7 @@ from websockets.typing import Origin, Subprotocol
 
 from collect.config import SimCameraConfig
 from collect.recorder.recorder import RecorderSettings
-from tests.browser import button, chromium
+from tests.browser import button, chromium, tab
 from web.access import Access, AccessSetupError, is_loopback, refusal
 from web.app import App, AppOptions
 from web.record import Setup, app_rig
@@ -199,8 +199,7 @@ def test_a_connection_gets_only_the_token_form_until_it_enters_the_token(app: Ap
 
 def test_a_browser_tab_asks_for_the_token_before_showing_anything(app: App) -> None:
     with chromium() as browser:
-        page = browser.new_page()
-        page.set_default_timeout(90_000)
+        page = tab(browser)
         page.goto(app.url)
         # viser's labels point at no input: the input in the row of the label
         rows = page.locator(".mantine-Flex-root").filter(has=page.locator("label", has_text="Access token"))
