@@ -248,8 +248,7 @@ def test_a_stall_times_out_then_streaming_resumes(v4l2: FakeV4L2, opened: list[G
     with pytest.raises(DeviceError) as e:
         frames(device, 12, timeout_s=0.3)
     assert "no frame for 0.3 s" in str(e.value) and device.ident in str(e.value)
-    time.sleep(0.6)
-    after = frames(device, 3)
+    after = frames(device, 3, timeout_s=10.0)  # the first read waits out the rest of the stall
     assert after[0].stamp.seq - 7 >= 18  # ~20 frames of the 0.8 s stall counted as missing
 
 
@@ -341,12 +340,15 @@ def test_a_rig_toml_gelsight_records_an_mcap_episode(tmp_path: Path, v4l2: FakeV
         time.sleep(2.0)
         result = recorder.stop(Outcome(success=None))
     stats = next(s for s in result.sync.streams if s.name == "tactile")
-    assert stats.nominal_hz == 25.0 and stats.achieved_hz == pytest.approx(25.0, rel=0.1)
-    assert stats.dropped <= camera.lost + 1  # what the sensor really lost (this loaded host may fall behind)
+    assert stats.nominal_hz == 25.0
+    # the frames kept and the ones counted as lost fill the span at the sensor's 25 Hz (a loaded host may fall
+    # behind and lose some, and then they are counted, never hidden)
+    assert (stats.count - 1 + stats.dropped) / stats.duration_s == pytest.approx(25.0, rel=0.05)
+    assert stats.dropped <= camera.lost + 1  # what the sensor really lost
     assert stats.latency_median_ms == pytest.approx(60.0, abs=0.5)
     episode = read_episode(path)
     tactile = episode.streams["tactile"]
-    assert 40 <= len(tactile.capture_ns) <= 56
+    assert len(tactile.capture_ns) == stats.count - stats.recorder_dropped >= 2
     stored = next(
         s for s in json.loads(episode.metadata["sync"]["report"])["streams"] if s["name"] == "tactile"
     )

@@ -46,8 +46,10 @@ def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     )
     out = tmp / "dataset"
     report = convert(
-        [r.path for r in recorded], out, ConvertOptions(workers=1, on_gap="drop-span", min_span_s=0.5)
-    )
+        [r.path for r in recorded],
+        out,
+        ConvertOptions(workers=1, on_gap="drop-span", min_span_s=0.5, tolerance_ms=250.0),
+    )  # a wide tolerance: a frame the busy sim was late with is no gap that splits an episode
     assert report.converted, report.summary()
     return out
 

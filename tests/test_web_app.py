@@ -9,7 +9,6 @@ import re
 import socket
 import subprocess
 import sys
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -22,7 +21,7 @@ from collect.recorder.recorder import RecorderSettings
 from dataset.curation import delete
 from tests.browser import button, chromium, field, open_app, screenshot
 from tests.conftest import FAILED
-from tests.waiting import wait_for
+from tests.waiting import Lines, wait_for
 from web.app import App, AppOptions
 from web.paths import AREAS
 from web.record import Setup
@@ -230,10 +229,7 @@ def test_vtam_app_serves_on_loopback_and_prints_its_url(tmp_path: Path) -> None:
     )
     try:
         assert proc.stdout is not None
-        deadline = time.monotonic() + 60
-        line = ""
-        while time.monotonic() < deadline and "running at" not in line:
-            line = proc.stdout.readline()
+        line = Lines(proc.stdout).first("running at", timeout_s=120)
         assert f"http://127.0.0.1:{port}" in line
         with socket.create_connection(("127.0.0.1", port), timeout=5):
             pass

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
-from typing import Any, Protocol
+from typing import IO, Any, Protocol
 
 
 class Ticks(Protocol):
@@ -29,3 +30,28 @@ def wait_for(
             return value
         time.sleep(0.02)
     raise AssertionError(f"{what}: not reached in {timeout_s:g} s")
+
+
+class Lines:
+    """What a child process prints on `stream`, read by a thread of its own, so that a test waits for a line with
+    `wait_for` and its timeout (a `readline()` in the test blocks past any deadline)."""
+
+    def __init__(self, stream: IO[str]) -> None:
+        self.lines: list[str] = []
+        threading.Thread(target=self._read, args=(stream,), daemon=True, name="test-lines").start()
+
+    def _read(self, stream: IO[str]) -> None:
+        for line in stream:
+            self.lines.append(line)
+
+    def first(self, needle: str, timeout_s: float = 60.0) -> str:
+        """The first line containing `needle`, once it is printed."""
+        try:
+            found = wait_for(
+                lambda: next((line for line in self.lines if needle in line), None),
+                timeout_s,
+                what=f"a line with {needle!r}",
+            )
+        except AssertionError as e:
+            raise AssertionError(f"{e}; it printed: {''.join(self.lines)[-2000:]!r}") from None
+        return str(found)
