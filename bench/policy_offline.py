@@ -32,6 +32,9 @@ class Args:
     at: list[int] = field(default_factory=lambda: [0, 10, 30])  # frames of each episode to predict at
     seed: int = 0
     device: str = "cpu"
+    noise: float = (
+        1.0  # the scale of the action sampler's starting noise (0: deterministic; `vtam eval --noise`)
+    )
 
 
 def main(args: Args) -> None:
@@ -41,7 +44,7 @@ def main(args: Args) -> None:
     from train.data import _numeric_columns, check_dataset, episode_frames
     from train.policy import LocalPolicy, Observation
 
-    policy = LocalPolicy(args.checkpoint, device=args.device, seed=args.seed)
+    policy = LocalPolicy(args.checkpoint, device=args.device, seed=args.seed, noise=args.noise)
     config = policy.config
     if config.threads:
         torch.set_num_threads(config.threads)

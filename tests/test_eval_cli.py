@@ -58,6 +58,7 @@ def test_vtam_eval_runs_a_served_policy_on_the_sim_rig_and_prints_the_table(tmp_
         (("--checkpoint", "nowhere"), "no checkpoint at nowhere"),
         (("--policy-url", "ws://127.0.0.1:9"), "cannot reach the policy server at ws://127.0.0.1:9"),
         (("--policy-url", "ws://127.0.0.1:9", "--trials", "0"), "--trials must be >= 1"),
+        (("--policy-url", "ws://127.0.0.1:9", "--noise", "1.5"), "--noise from 0 to 1"),
         (("--results", "no-such-folder"), "no such folder: no-such-folder"),
     ],
 )

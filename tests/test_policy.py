@@ -58,6 +58,18 @@ def test_local_policy_predicts_a_chunk_in_dataset_units(checkpoints: tuple[Path,
         policy.predict(observation(1))
 
 
+def test_without_noise_the_sampler_gives_one_chunk_per_observation(checkpoints: tuple[Path, Path]) -> None:
+    obs = observation(LocalPolicy(checkpoints[1], denoise_steps=3).config.data.memory_frames + 1)
+    sampled = [LocalPolicy(checkpoints[1], denoise_steps=3, seed=s).predict(obs).action for s in (1, 2)]
+    assert not np.allclose(sampled[0], sampled[1], atol=1e-4)  # two draws, two chunks
+    policy = LocalPolicy(checkpoints[1], denoise_steps=3, seed=1, noise=0.0)
+    first, again = policy.predict(obs).action, policy.predict(obs).action
+    np.testing.assert_array_equal(first, again)
+    assert not np.allclose(first, sampled[0], atol=1e-4)  # the draw's part is gone
+    with pytest.raises(ValueError, match=r"noise scale must be in \[0, 1\], got 1.5"):
+        LocalPolicy(checkpoints[1], noise=1.5)
+
+
 def test_a_stage_1_checkpoint_is_not_a_policy(checkpoints: tuple[Path, Path]) -> None:
     with pytest.raises(ValueError, match="stage-1"):
         LocalPolicy(checkpoints[0])

@@ -128,16 +128,20 @@ class VTAM(nn.Module):
 
     # -- stage II -------------------------------------------------------------------------------------
 
-    def backbone_features(self, batch: dict[str, Tensor]) -> list[Tensor]:
+    def backbone_features(
+        self, batch: dict[str, Tensor], *, generator: torch.Generator | None = None
+    ) -> list[Tensor]:
         """Per-layer backbone hidden states for the expert; without gradients unless stage II trains the backbone
         too (`optim.backbone_lr_scale` > 0) and this is a training step.
 
         Future latent frames are pure noise (sigma = 1, timestep 1000), memory frames clean (timestep 0),
-        as in GE-Act's action training and at inference. Returns `layers` tensors (B, V*T*h*w, hidden).
+        as in GE-Act's action training and at inference (drawn from `generator`, default torch's global one).
+        Returns `layers` tensors (B, V*T*h*w, hidden).
         """
         x0 = batch["latents"]
         cond = batch["cond_mask"].to(x0.dtype)
-        latents = torch.where(cond[:, None, None, :, None, None] > 0, x0, torch.randn_like(x0))
+        noise = torch.randn(x0.shape, generator=generator, device=x0.device, dtype=x0.dtype)
+        latents = torch.where(cond[:, None, None, :, None, None] > 0, x0, noise)
         timestep = (1 - cond) * TIMESTEP_SCALE
         grad = self.training and self.config.optim.backbone_lr_scale > 0 and torch.is_grad_enabled()
         with torch.set_grad_enabled(grad):
@@ -187,18 +191,27 @@ class VTAM(nn.Module):
 
     @torch.no_grad()
     def predict_chunk(
-        self, batch: dict[str, Tensor], steps: int = 10, *, generator: torch.Generator | None = None
+        self,
+        batch: dict[str, Tensor],
+        steps: int = 10,
+        *,
+        generator: torch.Generator | None = None,
+        noise: float = 1.0,
     ) -> dict[str, Tensor]:
         """One action chunk: the backbone once (its hidden states cached), then `steps` Euler steps of the expert.
+
+        The flow starts from Gaussian noise scaled by `noise`: 1 samples the learned distribution of chunks,
+        0 starts every chunk from the noise's mean (for an undertrained expert, the average of what it learned).
+        Both draws (the flow's start and the backbone's future frames) come from `generator`.
 
         Uses "latents", "cond_mask", "caption", "caption_mask", "state" (B, 16) and, under late fusion,
         "tactile". Returns {"action": (B, H, 7), "force": (B, H, 3), "state": (B, H, 16)}, normalised; "force" is
         absent when the model predicts none (`TrainConfig.predicts_force`).
         """
-        hidden = self.backbone_features(batch)
+        hidden = self.backbone_features(batch, generator=generator)
         state = batch["state"]
         b, horizon = state.shape[0], self.config.data.action_horizon
-        z = torch.randn(
+        z = noise * torch.randn(
             b,
             horizon,
             ACTION_DIM + FORCE_DIM + state.shape[1],

@@ -93,6 +93,7 @@ class LocalPolicy:
         *,
         device: str = "cpu",
         denoise_steps: int = 10,
+        noise: float = 1.0,
         vae_path: Path | None = None,
         cache_dir: Path | None = None,
         seed: int = 0,
@@ -131,6 +132,10 @@ class LocalPolicy:
         self.captions = CaptionCache(config, cache_dir or folder / "captions")
         self.device = device
         self.denoise_steps = denoise_steps
+        if not 0.0 <= noise <= 1.0:
+            raise ValueError(f"the sampler's noise scale must be in [0, 1], got {noise}")
+        self.noise = noise  # the scale of the sampler's starting noise (VTAM.predict_chunk)
+        self.seed = seed
         self.generator = torch.Generator(device=device).manual_seed(seed)
         views = list(config.data.views)
         if config.data.tactile_at_action_head:
@@ -191,7 +196,14 @@ class LocalPolicy:
             if d.tactile_at_action_head:
                 z = encoded["tactile"]  # (1, C, M + 1, h, w) -> tokens (1, (M + 1) h w, C)
                 batch["tactile"] = z.flatten(2).transpose(1, 2)
-            out = self.model.predict_chunk(batch, steps=self.denoise_steps, generator=self.generator)
+            # without the sampler's noise, the backbone's future-frame noise is one fixed draw as well: the same
+            # observation then always gives the same chunk (no chunk-to-chunk jitter from the draws)
+            generator = (
+                self.generator if self.noise > 0 else torch.Generator(self.device).manual_seed(self.seed)
+            )
+            out = self.model.predict_chunk(
+                batch, steps=self.denoise_steps, generator=generator, noise=self.noise
+            )
         action = out["action"][0].float().cpu()
         if "force" not in out:
             force = np.full((action.shape[0], 3), np.nan, dtype=np.float32)  # never predicted: not a value

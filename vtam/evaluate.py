@@ -63,6 +63,9 @@ class Eval:
     """With --checkpoint: where the policy's server process runs the model (cpu, cuda, cuda:1)."""
     denoise_steps: int = 10
     """Denoising steps of the action expert per chunk."""
+    noise: float = 1.0
+    """Scale of the action sampler's starting noise, 0 to 1: 1 samples the learned distribution of chunks, 0 gives
+    the same chunk for the same observation (deterministic)."""
     results: tuple[Path, ...] = ()
     """Instead of running trials: print the table of the trials recorded in these folders."""
 
@@ -92,8 +95,11 @@ class Eval:
                 file=sys.stderr,
             )
             return 2
-        if self.trials < 1 or self.seconds <= 0 or self.replan_s <= 0:
-            print("error: --trials must be >= 1, --seconds and --replan-s > 0", file=sys.stderr)
+        if self.trials < 1 or self.seconds <= 0 or self.replan_s <= 0 or not 0.0 <= self.noise <= 1.0:
+            print(
+                "error: --trials must be >= 1, --seconds and --replan-s > 0, --noise from 0 to 1",
+                file=sys.stderr,
+            )
             return 2
         try:
             rig = RigConfig.from_toml(self.rig) if self.rig is not None else None
@@ -163,7 +169,9 @@ class Eval:
             if stage != 2:
                 folder = resolve_checkpoint(self.checkpoint)
                 raise ValueError(f"{folder} is a stage-{stage} checkpoint; a policy needs stage 2")
-            process = PolicyProcess(self.checkpoint, device=self.device, denoise_steps=self.denoise_steps)
+            process = PolicyProcess(
+                self.checkpoint, device=self.device, denoise_steps=self.denoise_steps, noise=self.noise
+            )
         print(
             f"loading {process.checkpoint} into a `vtam serve-policy` child on {self.device} ...", flush=True
         )
@@ -274,6 +282,9 @@ class ServePolicy:
     """Where the model runs (cpu, cuda, cuda:1)."""
     denoise_steps: int = 10
     """Denoising steps of the action expert per chunk."""
+    noise: float = 1.0
+    """Scale of the action sampler's starting noise, 0 to 1: 1 samples the learned distribution of chunks, 0 gives
+    the same chunk for the same observation (deterministic)."""
     exit_with_stdin: bool = False
     """End when standard input closes: the app's child server ends with the app, even one killed with SIGKILL."""
 
@@ -320,7 +331,9 @@ class ServePolicy:
             else:
                 assert self.checkpoint is not None
                 resolve_checkpoint(self.checkpoint)  # a missing one is said at once, before torch loads
-                policy = LocalPolicy(self.checkpoint, device=self.device, denoise_steps=self.denoise_steps)
+                policy = LocalPolicy(
+                    self.checkpoint, device=self.device, denoise_steps=self.denoise_steps, noise=self.noise
+                )
             server = PolicyServer(policy, host=self.host, port=self.port, token=token).start()
         except (FileNotFoundError, ValueError, RuntimeError, OSError) as e:
             print(f"error: {e}", file=sys.stderr)

@@ -48,6 +48,7 @@ class PolicyProcess:
         *,
         device: str = "cpu",
         denoise_steps: int | None = None,
+        noise: float | None = None,
         timeout_s: float = 180.0,
         command: Sequence[str] = SERVER,
         lerobot: bool = False,
@@ -56,6 +57,7 @@ class PolicyProcess:
         self.lerobot = lerobot  # `checkpoint` is a policy saved by lerobot (serve-policy --lerobot-policy)
         self.device = device
         self.denoise_steps = denoise_steps  # the action expert's steps per chunk (None: the server's default)
+        self.noise = noise  # the scale of its sampler's starting noise (None: the server's default)
         self.timeout_s = timeout_s
         self.command = tuple(command)
         self.url: str | None = None
@@ -79,6 +81,8 @@ class PolicyProcess:
         argv = [*self.command, flag, str(self.checkpoint), "--port", "0", "--device", self.device]
         if self.denoise_steps is not None and not self.lerobot:
             argv += ["--denoise-steps", str(self.denoise_steps)]
+        if self.noise is not None and not self.lerobot:
+            argv += ["--noise", str(self.noise)]
         argv.append("--exit-with-stdin")  # the pipe closes when the parent ends, however it ends
         try:
             self._proc = proc = subprocess.Popen(
