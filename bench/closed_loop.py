@@ -98,7 +98,8 @@ class Args:
     seed: int = 7  # demo scene seeds (never the evaluation seeds)
     device: str = "cpu"  # where the policies run during evaluation
     quick: bool = False  # a configuration that runs in under 30 minutes: few demos, trials and minutes
-    train_args: tuple[str, ...] = ()  # extra `vtam train` options for every stage (e.g. --optim.batch-size 8)
+    # extra `vtam train` options for every stage and the learned VAE (e.g. --optim.batch-size 8)
+    train_args: tuple[str, ...] = ()
     act: bool = (
         True  # the peer: lerobot's ACT, trained by lerobot-train on the same dataset for VTAM's two stages'
     )
@@ -275,7 +276,10 @@ def train_vae(args: Args) -> float | None:
         return None if recorded is None else float(recorded)
     log = args.work / "logs" / "train-vae.log"
     with tqdm(total=1, desc="train the learned VAE", unit="vae") as bar:
-        cmd = vtam("train-vae", "--preset", args.preset, "--dataset", str(dataset_path(args)))
+        # with the stages' options: a VAE option there (e.g. --model.learned-vae-patch 2) is the VAE's as well
+        cmd = vtam(
+            "train-vae", "--preset", args.preset, "--dataset", str(dataset_path(args)), *args.train_args
+        )
         run(cmd, log)
         bar.update(1)
     # the trainer's own figure ("learned VAE trained in N s"), from this run or one an interrupted bench started

@@ -343,6 +343,39 @@ def test_the_expert_knows_where_a_backbone_token_is_only_with_token_positions(po
     )  # a fixed code, not a weight: checkpoints are unchanged
 
 
+def test_a_token_patch_packs_each_2x2_block_of_latent_cells_into_one_token() -> None:
+    config = variant(TINY, token_patch=2, expert_token_positions=True)
+    model = build(config).eval()
+    batch = make_batch(config)
+    latents = batch["latents"]
+    b, v, _, t, h, w = latents.shape
+    timestep = (~batch["cond_mask"]).float() * 500.0
+    args = (timestep, batch["caption"], batch["caption_mask"])
+    velocity, hidden = model.backbone(latents, *args, return_hidden_states=True)
+    assert velocity.shape == latents.shape  # the model still predicts every latent cell ...
+    assert all(
+        x.shape == (b, v * t * (h // 2) * (w // 2), config.model.hidden) for x in hidden
+    )  # ... from 1/4
+    assert model.expert.video_positions is not None and model.expert.video_positions.shape[0] == v * t * 16
+    assert model.predict_chunk(batch, steps=2)["action"].shape == (B, config.data.action_horizon, 7)
+    # without the blocks no token sees another: a poke at one latent cell moves exactly its token's 2x2 cells
+    model.backbone.transformer_blocks = nn.ModuleList()
+    base = model.backbone(latents, *args)[0]
+    poked = latents.clone()
+    poked[:, 1, :, 2, 3, 4] += 5.0
+    moved = (model.backbone(poked, *args)[0] - base).abs().amax(dim=(0, 2)) > 0  # (V, T, h, w)
+    expected = torch.zeros_like(moved)
+    expected[1, 2, 2:4, 4:6] = True
+    assert torch.equal(moved, expected)
+
+
+def test_a_token_patch_must_tile_the_latent_grid() -> None:
+    from train.config import ConfigError
+
+    with pytest.raises(ConfigError, match="multiples of 48"):
+        dataclasses.replace(TINY, model=dataclasses.replace(TINY.model, token_patch=6))
+
+
 def test_activation_checkpointing_gives_the_same_gradients() -> None:
     batch = make_batch(TINY)
     grads = []

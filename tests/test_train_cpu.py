@@ -19,7 +19,7 @@ import torch
 from PIL import Image
 from safetensors.torch import load_file
 
-from train.autoencoder import _evaluate, episode_frames, train_autoencoder
+from train.autoencoder import _evaluate, autoencoder_folder, episode_frames, train_autoencoder
 from train.config import ABLATIONS, ConfigError, TrainConfig, preset, with_ablation
 from train.data import (
     CaptionCache,
@@ -31,6 +31,7 @@ from train.data import (
     window_span,
 )
 from train.loop import read_checkpoint, resolve_checkpoint, train
+from train.model import video_grid
 from train.vae import load_vae, new_learned_vae
 
 
@@ -59,6 +60,14 @@ def shrunk(dataset: Path, out: Path, **overrides: object) -> TrainConfig:
 
 
 # ---- config -----------------------------------------------------------------------------------------------
+
+
+def test_a_finer_learned_vae_keeps_the_tokens_with_a_token_patch() -> None:
+    cpu = preset("cpu")
+    fine = dataclasses.replace(cpu, model=dataclasses.replace(cpu.model, learned_vae_patch=2, token_patch=2))
+    assert (fine.model.spatial_compression, fine.model.token_size) == (8, 16)
+    assert new_learned_vae(fine).spatial_compression_ratio == 8
+    assert video_grid(fine) == video_grid(cpu)  # 8x8 latent cells, 4x4 tokens a frame, as with the 16x VAE
 
 
 def test_the_cpu_preset_is_valid_and_sized_for_streaming() -> None:
@@ -114,6 +123,30 @@ def test_the_command_line_takes_an_ablation_for_any_preset(tmp_path: Path) -> No
 
 
 # ---- the learned VAE --------------------------------------------------------------------------------------
+
+
+def test_an_8x_learned_vae_is_its_own_cache_and_bench_vae_chip_counts_what_it_keeps_of_the_chip(
+    tiny_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from bench.vae_chip import Args, main
+
+    base = shrunk(tiny_dataset, tmp_path / "run")
+    fine = dataclasses.replace(base, model=dataclasses.replace(base.model, learned_vae_patch=2))
+    info = check_dataset(fine, tiny_dataset)
+    assert autoencoder_folder(fine, info, tmp_path) != autoencoder_folder(base, info, tmp_path)
+    report = train_autoencoder(fine, info, tmp_path / "cache")
+    assert load_vae(dataclasses.replace(fine, vae_path=report.folder)).spatial_compression == 8
+    main(Args(dataset=tiny_dataset, vae=report.folder))
+    out = capsys.readouterr().out
+    assert "8x spatial, 64x64 frames of 2 episodes" in out
+    rows = {
+        line.split("|")[1].strip(): line.split("|")[2:-1]
+        for line in out.splitlines()
+        if "| front" in line or "| wrist" in line
+    }
+    assert set(rows) == {"front, first", "front, every 15th", "wrist, first", "wrist, every 15th"}
+    assert rows["wrist, first"][0].strip() == "2"  # both episodes' home-pose frames
+    assert float(rows["wrist, first"][1]) > 5  # the chip is in the wrist camera's view from the home pose
 
 
 def test_the_learned_vae_trains_on_the_dataset_caches_and_reports(tiny_dataset: Path, tmp_path: Path) -> None:

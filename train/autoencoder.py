@@ -79,6 +79,8 @@ def autoencoder_folder(config: TrainConfig, info: DatasetInfo, cache_dir: Path) 
         "latent_channels": config.model.latent_channels,
         "autoencoder": {k: getattr(config.autoencoder, k) for k in config.autoencoder.__dataclass_fields__},
     }
+    if config.model.learned_vae_patch != 4:  # (the 16x VAEs trained before the option keep their keys)
+        spec["patch"] = config.model.learned_vae_patch
     key = hashlib.sha256(json.dumps(spec, sort_keys=True, default=list).encode()).hexdigest()[:24]
     return Path(cache_dir) / "vae" / key
 

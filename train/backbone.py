@@ -53,11 +53,13 @@ class MultiViewBackbone(nn.Module):
         self.cross_view_blocks: tuple[int, ...] = tuple(range(0, model.layers, model.cross_view_every))
         self.rope_interpolation_scale = (
             model.temporal_compression / VIDEO_FPS,
-            float(model.spatial_compression),
-            float(model.spatial_compression),
+            float(model.token_size),
+            float(model.token_size),
         )
-
-        self.proj_in = nn.Linear(model.latent_channels, hidden)  # patch size 1: one latent voxel per token
+        # a token is p x p latent cells of one latent frame (`model.token_patch`; LTX-Video's is 1)
+        self.patch = model.token_patch
+        cell = model.latent_channels * self.patch**2
+        self.proj_in = nn.Linear(cell, hidden)
         self.time_embed = AdaLayerNormSingle(hidden, use_additional_conditions=False)
         self.caption_projection = PixArtAlphaTextProjection(
             in_features=model.caption_channels, hidden_size=model.cross_attention_dim
@@ -81,7 +83,7 @@ class MultiViewBackbone(nn.Module):
         )
         self.scale_shift_table = nn.Parameter(torch.randn(2, hidden) / hidden**0.5)
         self.norm_out = nn.LayerNorm(hidden, eps=1e-6, elementwise_affine=False)
-        self.proj_out = nn.Linear(hidden, model.latent_channels)
+        self.proj_out = nn.Linear(hidden, cell)
 
     def forward(
         self,
@@ -105,12 +107,15 @@ class MultiViewBackbone(nn.Module):
             velocity (B, V, C, T, h, w) and, if asked, a list of `layers` tensors (B, V*T*h*w, hidden)
             (otherwise an empty list).
         """
-        b, v, c, t, h, w = latents.shape
+        b, v, c, t, lh, lw = latents.shape
         if v != self.num_views:
             raise ValueError(f"latents have {v} views, the backbone was built for {self.num_views}")
+        p = self.patch
+        h, w = lh // p, lw // p  # the token grid
         tokens_per_view = t * h * w
-        # (B, V, C, T, h, w) -> (B*V, T*h*w, C), token order (t, h, w) as LTX packs it.
-        x = self.proj_in(latents.flatten(3).transpose(2, 3).flatten(0, 1))
+        # (B, V, C, T, h p, w p) -> (B*V, T*h*w, C p p), token order (t, h, w) as LTX packs it.
+        packed = latents.reshape(b * v, c, t, h, p, w, p).permute(0, 2, 3, 5, 1, 4, 6)
+        x = self.proj_in(packed.reshape(b * v, tokens_per_view, c * p * p))
 
         # Timesteps are per latent frame: embed B*V*T of them, then repeat over the h*w tokens of a frame.
         frame_t = timestep.expand(b, v, t) if timestep.dim() == 3 else timestep[:, None].expand(b, v, t)
@@ -146,8 +151,10 @@ class MultiViewBackbone(nn.Module):
                 hidden_states.append(x.reshape(b, v * tokens_per_view, -1))
 
         shift, scale = (self.scale_shift_table[None, None] + embedded[:, :, None]).unbind(dim=2)
-        out = self.proj_out(self.norm_out(x) * (1 + scale) + shift)  # (B*V, L, C)
-        velocity = out.transpose(1, 2).reshape(b, v, c, t, h, w)
+        out = self.proj_out(self.norm_out(x) * (1 + scale) + shift)  # (B*V, L, C p p)
+        velocity = (
+            out.reshape(b, v, t, h, w, c, p, p).permute(0, 1, 5, 2, 3, 6, 4, 7).reshape(b, v, c, t, lh, lw)
+        )
         return velocity, hidden_states
 
     def _run(

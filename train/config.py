@@ -62,6 +62,13 @@ class ModelConfig:
     # tests (8x, 4x); "learned": a small VAE trained on the dataset's own frames first (train/autoencoder.py;
     # 16x, 4x), since no pretrained weights can be downloaded here
     vae: Literal["ltx", "tiny", "learned"] = "ltx"
+    # The learned VAE's first step folds learned_vae_patch x learned_vae_patch pixels into a cell before its two 2x
+    # down-samplings: 4 compresses 16x, 2 compresses 8x. At 64x64 the 16x VAE loses the chip in the wrist view
+    # from the home pose (where a policy must find it) and the 8x VAE keeps it (issue 16's figures).
+    learned_vae_patch: int = 4
+    # Latent cells per backbone token along each side (DiT's patch size): 2 packs 2x2 cells (4 x latent_channels)
+    # into one token, so an 8x VAE's finer latents cost the backbone no more tokens than a 16x VAE's.
+    token_patch: int = 1
     activation_checkpointing: bool = False  # recompute activations in the backward pass (large presets)
 
     @property
@@ -70,7 +77,13 @@ class ModelConfig:
 
     @property
     def spatial_compression(self) -> int:
-        return {"ltx": 32, "tiny": 8, "learned": 16}[self.vae]
+        """Pixels per latent cell along each side."""
+        return {"ltx": 32, "tiny": 8, "learned": 4 * self.learned_vae_patch}[self.vae]
+
+    @property
+    def token_size(self) -> int:
+        """Pixels per backbone token along each side."""
+        return self.spatial_compression * self.token_patch
 
     @property
     def temporal_compression(self) -> int:
@@ -80,6 +93,8 @@ class ModelConfig:
         for name in ("layers", "heads", "head_dim", "expert_width", "expert_heads", "cross_view_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"model.{name} must be >= 1")
+        if self.learned_vae_patch not in (1, 2, 4, 8) or self.token_patch < 1:
+            raise ConfigError("model.learned_vae_patch must be 1, 2, 4 or 8 and model.token_patch >= 1")
         if self.expert_width % self.expert_heads:
             raise ConfigError(
                 f"model.expert_width ({self.expert_width}) must be divisible by model.expert_heads "
@@ -231,11 +246,11 @@ class TrainConfig:
     autoencoder: AutoencoderConfig = field(default_factory=AutoencoderConfig)  # model.vae = "learned" only
 
     def __post_init__(self) -> None:
-        c = self.model.spatial_compression
-        if self.data.height % c or self.data.width % c:
+        c, p = self.model.spatial_compression, self.model.token_patch
+        if self.data.height % (c * p) or self.data.width % (c * p):
             raise ConfigError(
                 f"data.height x data.width = {self.data.height}x{self.data.width}: the VAE compresses 1/{c} "
-                f"spatially, so both must be multiples of {c}"
+                f"spatially and a backbone token packs {p}x{p} latent cells, so both must be multiples of {c * p}"
             )
         t = self.model.temporal_compression
         if self.data.future_frames < 1 or (self.data.future_frames - 1) % t:

@@ -50,7 +50,7 @@ def video_grid(config: TrainConfig) -> tuple[int, int, int, int]:
     """(views, latent frames, rows, columns) of the backbone's tokens: memory frames, then the future chunk."""
     d, m = config.data, config.model
     frames = d.memory_frames + 1 + (d.future_frames - 1) // m.temporal_compression
-    c = m.spatial_compression
+    c = m.token_size
     return len(d.views), frames, d.height // c, d.width // c
 
 

@@ -50,13 +50,18 @@ def _tiny_kwargs(latent_channels: int, channels: tuple[int, int] = (8, 16), patc
 
 
 def new_learned_vae(config: TrainConfig) -> Any:
-    """An untrained "learned" VAE (patch 4 then two 2x blocks: 16x spatial, 4x temporal), seeded."""
+    """An untrained "learned" VAE (patch `model.learned_vae_patch` then two 2x blocks: 16x spatial at patch 4,
+    4x temporal), seeded."""
     from diffusers import AutoencoderKLLTXVideo
 
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.autoencoder.seed)
         return AutoencoderKLLTXVideo(
-            **_tiny_kwargs(config.model.latent_channels, config.autoencoder.channels, patch=4)
+            **_tiny_kwargs(
+                config.model.latent_channels,
+                config.autoencoder.channels,
+                patch=config.model.learned_vae_patch,
+            )
         )
 
 
