@@ -40,7 +40,7 @@ from collect.session import wait_until_live
 from collect.sim.render import CameraModel
 from dataset.episode import read_episode
 from tests.fakes import pyrealsense2 as fake_rs
-from tests.waiting import wait_for
+from tests.waiting import recorded, wait_for
 
 SMALL = {"width": 64, "height": 48}
 SETTINGS = RecorderSettings(min_free_bytes=1 << 20, planned_margin=0, reserve_bytes=1 << 20)
@@ -318,7 +318,7 @@ def test_each_episode_starts_with_the_camera_calibrations(camera: fake_rs.FakeCa
         calibrations = rig.calibrations()
         assert set(calibrations) == {"front", "wrist"}  # the RealSense and the simulated camera
         recorder.start(path, EpisodeInfo(episode_id="e", task="t"), calibrations=calibrations)
-        wait_for(lambda: recorder.counts().get("front", 0) > 10, 60, what="11 recorded front frames")
+        recorded(recorder.counts, {"front": 11})
         result = recorder.stop()
     assert result.counts["front"] > 10
     got: dict[str, list[bytes]] = {}

@@ -23,7 +23,7 @@ from collect.teleop import TargetTeleop
 from dataset.episode import read_episode
 from dataset.virtual_force import Estimator
 from tests.fakes.v4l2 import FakeV4L2
-from tests.waiting import wait_for
+from tests.waiting import recorded, wait_for
 from web.live import ForceTracker
 from web.paths import DataRoot, PathError
 from web.record import NotAllowed, RecordSession, ReferenceStatus, Setup, app_rig
@@ -44,7 +44,7 @@ def test_record_review_keep(session: RecordSession) -> None:
     session.start("tab-a")
     assert session.status().state == "recording"
     # frames recorded, not time passed: a loaded host renders the sim's cameras below 30 Hz
-    wait_for(lambda: session.status().counts.get("front", 0) > 32, 60, what="33 front frames")
+    recorded(lambda: session.status().counts, {"front": 33})
     status = session.status()
     assert status.episode is not None
     session.stop("tab-a")
@@ -203,11 +203,7 @@ def test_capturing_the_tactile_reference_obeys_control_and_state(session: Record
     assert current is not None and current.captured_ns == taken.captured_ns
 
     session.start("a")  # every episode from now on carries it
-    wait_for(
-        lambda: min(session.status().counts.get(v, 0) for v in ("front", "wrist", "tactile")) > 0,
-        60,
-        what="a recorded frame of every camera",
-    )
+    recorded(lambda: session.status().counts)
     session.stop("a")
     episode = read_episode(session.keep("a"))
     assert episode.tactile_reference is not None

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import IO, Any, Protocol
 
 
@@ -55,3 +55,20 @@ class Lines:
         except AssertionError as e:
             raise AssertionError(f"{e}; it printed: {''.join(self.lines)[-2000:]!r}") from None
         return str(found)
+
+
+def recorded(
+    counts: Callable[[], Mapping[str, int]],
+    at_least: Mapping[str, int] | None = None,
+    timeout_s: float = 60.0,
+) -> None:
+    """Wait until every stream of the recording has a sample (an episode is read back only with one of each:
+    stopping after the cameras' first frames may beat a stream of the same rate on a loaded host) and the streams
+    in `at_least` that many; `counts` is the recorder's or the session's per-stream count."""
+    need = dict(at_least or {})
+
+    def done() -> bool:
+        now = counts()
+        return bool(now) and min(now.values()) > 0 and all(now.get(s, 0) >= n for s, n in need.items())
+
+    wait_for(done, timeout_s, what=f"a sample of every stream{f' and {need}' if need else ''}")
